@@ -1,0 +1,67 @@
+"""The leader: ``x0' = u0(t)`` (first order) or ``x0' = v0, v0' = u0(t)`` (second order)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from agents.core.profiles import Profile
+
+__all__ = ["LeaderModel"]
+
+
+@dataclass(frozen=True)
+class LeaderModel:
+    """Leader dynamics with one input profile per position component.
+
+    Attributes
+    ----------
+    order : 1 or 2
+    profiles : one :class:`Profile` per component, length ``dim``
+    x0, v0 : initial position and velocity, shape ``(dim,)``
+    """
+
+    order: int
+    profiles: tuple[Profile, ...]
+    x0: np.ndarray
+    v0: np.ndarray
+
+    @classmethod
+    def build(cls, order: int, profiles: Sequence[Profile], x0: Sequence[float],
+              v0: Sequence[float] | None = None) -> LeaderModel:
+        dim = len(profiles)
+        x = np.asarray(x0, dtype=float).reshape(dim)
+        v = np.zeros(dim) if v0 is None else np.asarray(v0, dtype=float).reshape(dim)
+        return cls(order, tuple(profiles), x, v)
+
+    @property
+    def dim(self) -> int:
+        return len(self.profiles)
+
+    def u0(self, t: float) -> np.ndarray:
+        """``u0(t)``, shape ``(dim,)``."""
+        return np.array([float(p.value(t)) for p in self.profiles])
+
+    def u0_rate(self, t: float) -> np.ndarray:
+        """``du0/dt``, shape ``(dim,)``."""
+        return np.array([float(p.rate(t)) for p in self.profiles])
+
+    def initial_state(self) -> dict[str, np.ndarray]:
+        s = {"x": self.x0.copy()}
+        if self.order == 2:
+            s["v"] = self.v0.copy()
+        return s
+
+    def u0_table(self, times: np.ndarray) -> np.ndarray:
+        """``u0`` at many times at once, shape ``(len(times), dim)``."""
+        return np.stack([np.asarray(p.value(times), dtype=float) for p in self.profiles], axis=-1)
+
+    def rhs(self, s: Mapping[str, np.ndarray], u0: np.ndarray) -> dict[str, np.ndarray]:
+        """Leader dynamics driven by its input ``u0`` (shape ``(dim,)``)."""
+        return {"x": u0} if self.order == 1 else {"x": s["v"], "v": u0}
+
+    def view(self, s: Mapping[str, np.ndarray], u0: np.ndarray) -> dict[str, np.ndarray]:
+        """What the leader can send: ``x0``, ``u0`` and its velocity ``v0`` (``= u0`` in first order)."""
+        return {"x0": s["x"], "u0": u0, "v0": s["v"] if self.order == 2 else u0}

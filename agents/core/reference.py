@@ -1,0 +1,133 @@
+"""The ideal-graph reference: every agent at once, instant lossless exchange, fixed-step integration.
+
+The neighbour terms of all followers are ``L @ Q`` (sparse, ``O(edges)``), the leader terms are
+``b * (...)`` with ``b`` of shape ``(N, 1)``: the same local equations as an agent, vectorized.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from agents.core.algorithms import Algorithm, State
+from agents.core.graph import Graph
+from agents.core.leader import LeaderModel
+from agents.core.params import Params
+
+__all__ = ["METHODS", "RECORDED", "Problem", "derivatives", "laplacian_operator", "simulate"]
+
+METHODS = ("euler", "rk4")
+RECORDED = ("x", "v", "u", "x0_hat", "u0_hat", "v0_hat", "v_hat", "d")
+DENSE_BELOW = 256  # below this many followers a dense L @ Q beats CSR
+
+
+@dataclass(frozen=True)
+class Problem:
+    """Everything the ideal run needs. ``x_init``/``v_init`` have shape ``(N, dim)``."""
+
+    graph: Graph
+    algorithm: Algorithm
+    params: Params
+    leader: LeaderModel
+    x_init: np.ndarray
+    v_init: np.ndarray | None = None
+
+    def initial_state(self) -> dict[str, State]:
+        p = self.vector_params()
+        return {"f": self.algorithm.initial_state(self.x_init, self.v_init, p),
+                "l": self.leader.initial_state()}
+
+    def vector_params(self) -> Params:
+        """``Params`` with ``tau`` shaped ``(N, 1)`` to broadcast over followers."""
+        tau = np.broadcast_to(np.asarray(self.params.tau, dtype=float), (self.graph.n,)).reshape(-1, 1)
+        return Params(**{**self.params.__dict__, "tau": tau})
+
+
+Combined = dict[str, State]
+Laplacian = np.ndarray | sp.csr_array
+
+
+def derivatives(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np.ndarray,
+                y: Mapping[str, State]) -> tuple[Combined, State, np.ndarray, dict]:
+    """Right-hand side of the whole system at leader input ``u0``; also the observations, ``u``, leader view."""
+    alg = problem.algorithm
+    leader = problem.leader.view(y["l"], u0)
+    obs = alg.observe(y["f"], leader, b, p)
+    nbr = {q: L @ obs[q] for q in alg.shared}
+    df, u = alg.rhs(y["f"], obs, nbr, leader, b, p)
+    return {"f": df, "l": problem.leader.rhs(y["l"], u0)}, obs, u, leader
+
+
+def laplacian_operator(graph: Graph, dense_below: int = DENSE_BELOW) -> Laplacian:
+    """``L`` as a dense array for small graphs (faster there) and CSR otherwise; both are ``O(edges)``-exact."""
+    L = graph.laplacian()
+    return L.toarray() if graph.n < dense_below else L
+
+
+def _axpy(y: Combined, h: float, dy: Combined) -> Combined:
+    return {g: {k: y[g][k] + h * dy[g][k] for k in y[g]} for g in y}
+
+
+def _euler(f: Callable[[int, Combined], Combined], k: int, y: Combined, dt: float, k1: Combined) -> Combined:
+    return _axpy(y, dt, k1)
+
+
+def _rk4(f: Callable[[int, Combined], Combined], k: int, y: Combined, dt: float, k1: Combined) -> Combined:
+    # f takes the half-step index: 2k is t_k, 2k + 1 is t_k + dt / 2
+    k2 = f(2 * k + 1, _axpy(y, dt / 2, k1))
+    k3 = f(2 * k + 1, _axpy(y, dt / 2, k2))
+    k4 = f(2 * k + 2, _axpy(y, dt, k3))
+    return {g: {n: y[g][n] + dt / 6 * (k1[g][n] + 2 * (k2[g][n] + k3[g][n]) + k4[g][n]) for n in y[g]}
+            for g in y}
+
+
+def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4",
+             record_dt: float | None = None,
+             progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
+    """Integrate the ideal system from 0 to ``duration`` with fixed step ``dt``.
+
+    Returns the time series: ``t`` (T,), leader ``x0``, ``v0``, ``u0`` (T, dim) and every recorded
+    follower quantity of :data:`RECORDED` the algorithm has, shape (T, N, dim). The grid is every
+    ``record_dt`` (rounded to a multiple of ``dt``; default every step) and always holds the final time.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if not (dt > 0 and duration > 0 and np.isfinite(dt) and np.isfinite(duration)):
+        raise ValueError(f"dt and duration must be > 0, got dt={dt}, duration={duration}")
+    problem.graph.require_reachable()
+    steps = max(1, round(duration / dt))
+    every = max(1, round((record_dt or dt) / dt))
+    rec_steps = np.unique(np.r_[np.arange(0, steps + 1, every), steps])
+    L = laplacian_operator(problem.graph)
+    b = problem.graph.b.reshape(-1, 1)
+    p = problem.vector_params()
+    u0_half = problem.leader.u0_table(np.arange(2 * steps + 1) * (dt / 2))  # u0 at every half step
+    step = _rk4 if method == "rk4" else _euler
+
+    def f(half: int, y: Combined) -> Combined:
+        return derivatives(problem, L, b, p, u0_half[half], y)[0]
+
+    y = problem.initial_state()
+    out: dict[str, np.ndarray] = {}
+    n_rec, row = len(rec_steps), 0
+    for k in range(steps + 1):
+        dy, obs, u, leader = derivatives(problem, L, b, p, u0_half[2 * k], y)
+        if k == rec_steps[row]:
+            values = {**y["f"], **obs, "u": u, **{f"{q}_l": leader[q] for q in ("x0", "v0", "u0")}}
+            if not out:
+                out = {name: np.empty((n_rec, *np.shape(v))) for name, v in values.items()
+                       if name in RECORDED or name.endswith("_l")}
+            for name in out:
+                out[name][row] = values[name]
+            row += 1
+            if progress is not None:
+                progress(k * dt)
+        if k < steps:
+            y = step(f, k, y, dt, dy)
+    ts = {"t": rec_steps * dt}
+    ts.update({q: out.pop(f"{q}_l") for q in ("x0", "v0", "u0")})
+    ts.update(out)
+    return ts

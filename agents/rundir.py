@@ -1,0 +1,99 @@
+"""The run directory: what every run (ideal, distributed, virtual) leaves behind.
+
+``status.json`` is written first with ``state = "running"`` and rewritten at the end as ``complete``,
+``interrupted`` or ``failed`` with a reason, so a directory is never half-written without saying so.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.analysis import metrics as metrics_mod
+from agents.analysis import report as report_mod
+from agents.analysis import timeseries_io
+
+__all__ = ["RunDir", "default_out_dir", "scenario_record"]
+
+
+def default_out_dir(scenario_name: str, kind: str) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{scenario_name}-{kind}-{stamp}"
+
+
+def scenario_record(scenario: Any) -> dict[str, Any]:
+    """The scenario as run (JSON-ready)."""
+    return {"name": scenario.name, "source": scenario.source, "algorithm": scenario.algorithm.name,
+            "params": scenario.params.to_dict(), "assumed": scenario.assumed,
+            "graph": {"followers": scenario.graph.n, "edges": [[i + 1, j + 1, w] for i, j, w in scenario.graph.edges],
+                      "leader_weights": scenario.graph.b.tolist()},
+            "file": scenario.raw}
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=_jsonable) + "\n")
+    os.replace(tmp, path)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
+
+
+class RunDir:
+    """Owner of one run directory; use as a context manager so the final state is always recorded."""
+
+    def __init__(self, path: Path, kind: str) -> None:
+        self.path = Path(path)
+        self.kind = kind
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.set_state("running")
+
+    def set_state(self, state: str, detail: str = "") -> None:
+        _write_json(self.path / "status.json", {
+            "state": state, "kind": self.kind, "detail": detail,
+            "updated": datetime.now(UTC).isoformat(timespec="seconds")})
+
+    def write_json(self, name: str, data: Any) -> Path:
+        _write_json(self.path / name, data)
+        return self.path / name
+
+    def write_results(self, ts: Mapping[str, np.ndarray], meta: dict[str, Any], *,
+                      ideal: Mapping[str, np.ndarray] | None = None,
+                      extra_metrics: Mapping[str, Any] | None = None,
+                      extra_sections: dict[str, str] | None = None, figures: bool = True) -> dict[str, Any]:
+        """Time series (npz + csv), metrics.json, figures, report.md. Returns the metrics."""
+        timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
+        timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
+        metrics = metrics_mod.compute_metrics(ts, meta)
+        if ideal is not None:
+            metrics["deviation_from_ideal"] = metrics_mod.deviation_from_ideal(ts, ideal)
+        metrics.update(extra_metrics or {})
+        metrics_mod.write_metrics(self.path / "metrics.json", metrics)
+        if figures:
+            from agents.analysis import plots
+
+            plots.plot_run(ts, meta, self.path, ideal=ideal)
+        report_mod.write_report(self.path, metrics, meta, extra_sections)
+        return metrics
+
+    def __enter__(self) -> RunDir:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
+        if exc_type is None:
+            self.set_state("complete")
+        elif issubclass(exc_type, KeyboardInterrupt):
+            self.set_state("interrupted", "stopped by SIGINT/SIGTERM before the results were written")
+        else:
+            self.set_state("failed", f"{exc_type.__name__}: {exc}")

@@ -1,0 +1,43 @@
+"""``lftrack simulate``: the ideal-graph reference run of a scenario, written to a run directory."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.core.reference import simulate
+from agents.progress import Progress
+from agents.rundir import RunDir, scenario_record
+from scenarios import Scenario
+
+__all__ = ["ideal_run", "run_meta", "simulate_to_dir"]
+
+
+def run_meta(scenario: Scenario, *, dt: float, method: str, duration: float, kind: str) -> dict[str, Any]:
+    return {"scenario": scenario.name, "algorithm": scenario.algorithm.name, "order": scenario.algorithm.order,
+            "followers": scenario.graph.ids, "dim": scenario.dim, "params": scenario.params.to_dict(),
+            "assumed": scenario.assumed, "dt": dt, "method": method, "duration": duration, "kind": kind}
+
+
+def ideal_run(scenario: Scenario, *, dt: float | None = None, method: str | None = None,
+              duration: float | None = None, record_dt: float | None = None,
+              label: str = "ideal") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Run the reference simulator with the scenario's settings unless overridden."""
+    sim = scenario.simulation
+    sim = replace(sim, dt=dt or sim.dt, method=method or sim.method, record_dt=record_dt or sim.record_dt)
+    T = duration or scenario.duration
+    with Progress(T, label) as bar:
+        ts = simulate(scenario.problem(), duration=T, dt=sim.dt, method=sim.method, record_dt=sim.record_dt,
+                      progress=bar.update)
+    return ts, run_meta(scenario, dt=sim.dt, method=sim.method, duration=T, kind="ideal")
+
+
+def simulate_to_dir(scenario: Scenario, out: Path, **overrides: Any) -> dict[str, Any]:
+    """Ideal run → ``out``: timeseries, metrics, figures, report. Returns the metrics."""
+    with RunDir(out, "simulate") as run:
+        run.write_json("scenario.json", scenario_record(scenario))
+        ts, meta = ideal_run(scenario, **overrides)
+        return run.write_results(ts, meta)

@@ -1,0 +1,242 @@
+"""Scenario files (TOML) → a validated :class:`Scenario`.
+
+A scenario names the algorithm, the follower graph (1-based follower numbers as in the paper), the
+gains, the leader's input, the initial conditions (leader first, as the paper writes ``x(0)``), and the
+settings of the reference simulator, the agent runtime and the network. See ``paper-first-order.toml``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.core import graph as graphs
+from agents.core.algorithms import ALGORITHMS, Algorithm
+from agents.core.leader import LeaderModel
+from agents.core.params import REMEDIES, Params, Remedy
+from agents.core.profiles import ProfileError, profile_from_spec
+from agents.core.reference import METHODS, Problem
+from scenarios._validate import ScenarioError, Table
+
+__all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "parse",
+           "resolve", "shipped"]
+
+SHIPPED_DIR = Path(__file__).parent
+TOP_KEYS = {"name", "description", "algorithm", "duration", "dim", "graph", "params", "leader",
+            "initial", "simulation", "runtime", "network", "assumed"}
+BUILDERS = ("ring", "line", "star", "complete", "grid", "random")
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    dt: float = 1e-3
+    method: str = "rk4"
+    record_dt: float = 0.01
+
+
+@dataclass(frozen=True)
+class RuntimeSettings:
+    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period)."""
+
+    rate_hz: float = 100.0
+    rates: dict[str, float] = field(default_factory=dict)
+    jitter: float = 0.0
+    speed: float = 1.0
+
+    def rate_of(self, agent: str) -> float:
+        return self.rates.get(agent, self.rate_hz)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str
+    description: str
+    algorithm: Algorithm
+    graph: graphs.Graph
+    params: Params
+    leader: LeaderModel
+    x_init: np.ndarray  # (N, dim)
+    v_init: np.ndarray | None
+    duration: float
+    simulation: SimulationSettings
+    runtime: RuntimeSettings
+    network: dict[str, Any]
+    assumed: dict[str, Any]  # values the paper leaves open, as stated by the file
+    raw: dict[str, Any]  # the file as parsed, for the run record
+
+    @property
+    def dim(self) -> int:
+        return self.leader.dim
+
+    @property
+    def agent_ids(self) -> list[str]:
+        return ["leader", *self.graph.ids]
+
+    def problem(self) -> Problem:
+        return Problem(self.graph, self.algorithm, self.params, self.leader, self.x_init, self.v_init)
+
+
+def shipped() -> dict[str, Path]:
+    """Scenarios that ship with lftrack, by name."""
+    return {p.stem: p for p in sorted(SHIPPED_DIR.glob("*.toml"))}
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """A path to an existing file, or the name of a shipped scenario."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    known = shipped()
+    if str(name_or_path) in known:
+        return known[str(name_or_path)]
+    raise ScenarioError(str(name_or_path), "<file>",
+                        f"no such file and no shipped scenario by that name; shipped: {sorted(known)}")
+
+
+def load(name_or_path: str | Path) -> Scenario:
+    path = resolve(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(str(path), "<syntax>", f"not valid TOML: {exc}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(str(path), "<file>", f"cannot read: {exc}") from None
+    return parse(data, str(path))
+
+
+def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
+    top = Table(source, data)
+    top.refuse_unknown(TOP_KEYS)
+    algorithm = ALGORITHMS[top.string("algorithm", required=True, choices=ALGORITHMS)]
+    dim = top.integer("dim", 1, minimum=1)
+    if dim > 3:
+        raise top.error("dim", f"positions have 1, 2 or 3 components, got {dim}")
+    graph = _graph(top.table("graph", required=True))
+    n = graph.n
+    leader_t = top.table("leader", required=True)
+    leader_t.refuse_unknown({"input"})
+    profiles = _profiles(leader_t, dim)
+    initial = top.table("initial", required=True)
+    initial.refuse_unknown({"x", "v"})
+    x = _initial(initial, "x", n, dim)
+    v = _initial(initial, "v", n, dim) if algorithm.order == 2 or initial.has("v") else None
+    if algorithm.order == 2 and v is None:
+        raise initial.error("v", "second-order algorithms need initial velocities (leader first)")
+    leader = LeaderModel.build(algorithm.order, profiles, x[0], None if v is None else v[0])
+    try:
+        graph.require_reachable()
+    except graphs.UnreachableLeaderError as exc:
+        raise ScenarioError(source, "graph", str(exc)) from None
+    return Scenario(
+        name=top.string("name", Path(source).stem),
+        source=source,
+        description=top.string("description", ""),
+        algorithm=algorithm,
+        graph=graph,
+        params=_params(top.table("params"), n),
+        leader=leader,
+        x_init=x[1:],
+        v_init=None if v is None else v[1:],
+        duration=top.number("duration", 60.0, positive=True),
+        simulation=_simulation(top.table("simulation")),
+        runtime=_runtime(top.table("runtime"), graph.ids),
+        network=dict(top.raw("network", {})),
+        assumed=dict(top.raw("assumed", {})),
+        raw=data,
+    )
+
+
+def _graph(t: Table) -> graphs.Graph:
+    t.refuse_unknown({"followers", "edges", "builder", "leader_weights", "leader_to", "rows", "cols",
+                      "extra_edges", "seed"})
+    try:
+        if t.has("edges"):
+            n = t.integer("followers", required=True, minimum=1)
+            edges = t.raw("edges")
+            if not isinstance(edges, list) or not all(isinstance(e, list) for e in edges):
+                raise t.error("edges", "expected a list of [i, j] or [i, j, weight] (followers 1..N)")
+            zero_based = [(int(e[0]) - 1, int(e[1]) - 1, *e[2:]) for e in edges if len(e) >= 2]
+            if len(zero_based) != len(edges):
+                raise t.error("edges", "every edge is [i, j] or [i, j, weight]")
+            b = t.numbers("leader_weights", length=n, minimum=0.0, required=True)
+            return graphs.from_edges(n, zero_based, b)
+        builder = t.string("builder", required=True, choices=BUILDERS)
+        leader_to = [i - 1 for i in t.numbers("leader_to", default=[1]).astype(int)]
+        if builder == "grid":
+            g = graphs.grid(t.integer("rows", required=True, minimum=1),
+                            t.integer("cols", required=True, minimum=1), leader_to)
+        elif builder == "random":
+            g = graphs.random_connected(t.integer("followers", required=True, minimum=1),
+                                        t.integer("extra_edges", 0, minimum=0), t.integer("seed", 0), leader_to)
+        else:
+            g = getattr(graphs, builder)(t.integer("followers", required=True, minimum=1), leader_to)
+        if t.has("leader_weights"):
+            g = graphs.Graph(g.A, t.numbers("leader_weights", length=g.n, minimum=0.0))
+        return g
+    except graphs.UnreachableLeaderError:
+        raise
+    except (graphs.GraphError, IndexError) as exc:
+        raise t.error("", str(exc)) from None
+
+
+def _profiles(t: Table, dim: int) -> list:
+    spec = t.raw("input", required=True)
+    specs = spec if isinstance(spec, list) else [spec]
+    if len(specs) != dim:
+        raise t.error("input", f"expected {dim} input profile(s), one per position component, got {len(specs)}")
+    try:
+        return [profile_from_spec(s, t.key(f"input[{k}]") if dim > 1 else t.key("input"))
+                for k, s in enumerate(specs)]
+    except ProfileError as exc:
+        raise ScenarioError(t.source, "leader.input", str(exc)) from None
+
+
+def _initial(t: Table, name: str, n: int, dim: int) -> np.ndarray:
+    arr = t.numbers(name, length=n + 1, required=True)
+    if arr.ndim == 1 and dim == 1:
+        return arr.reshape(n + 1, 1)
+    if arr.shape != (n + 1, dim):
+        raise t.error(name, f"expected {n + 1} entries (leader first) of {dim} components, got shape {arr.shape}")
+    return arr
+
+
+def _params(t: Table, n: int) -> Params:
+    t.refuse_unknown({"k1", "k2", "l", "c", "tau", "d0", "remedy"})
+    tau_raw = t.raw("tau", 1.0)
+    tau: Any = (t.numbers("tau", length=n, minimum=0.0) if isinstance(tau_raw, list)
+                else t.number("tau", 1.0, positive=True))
+    if isinstance(tau, np.ndarray) and np.any(tau <= 0):
+        raise t.error("tau", f"every tau_i must be > 0, got {tau.tolist()}")
+    remedy_t = t.table("remedy")
+    remedy_t.refuse_unknown({"kind", "width", "leak"})
+    try:
+        remedy = Remedy(remedy_t.string("kind", "none", choices=REMEDIES),
+                        remedy_t.number("width", 0.0, minimum=0.0), remedy_t.number("leak", 0.0, minimum=0.0))
+    except ValueError as exc:
+        raise remedy_t.error("", str(exc)) from None
+    return Params(k1=t.number("k1", 1.0, positive=True), k2=t.number("k2", 2.0, positive=True),
+                  l=t.number("l", 1.0, positive=True), c=t.number("c", 0.5, positive=True), tau=tau,
+                  d0=t.number("d0", 0.0, minimum=0.0), remedy=remedy)
+
+
+def _simulation(t: Table) -> SimulationSettings:
+    t.refuse_unknown({"dt", "method", "record_dt"})
+    return SimulationSettings(t.number("dt", 1e-3, positive=True), t.string("method", "rk4", choices=METHODS),
+                              t.number("record_dt", 0.01, positive=True))
+
+
+def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
+    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed"})
+    rates_t = t.table("rates")
+    rates_t.refuse_unknown({"leader", *ids})
+    rates = {k: rates_t.number(k, positive=True) for k in rates_t.data}
+    jitter = t.number("jitter", 0.0, minimum=0.0)
+    if jitter >= 1:
+        raise t.error("jitter", f"tick jitter is a fraction of the period in [0, 1), got {jitter}")
+    return RuntimeSettings(t.number("rate_hz", 100.0, positive=True), rates, jitter,
+                           t.number("speed", 1.0, positive=True))
