@@ -1,0 +1,165 @@
+"""One agent's state machine over the core algebra: messages in, ticks, messages out. No I/O, no clock.
+
+A follower keeps the latest value received from each neighbour (its **mailbox**, with the value's
+age) and, on each tick at simulated time ``now``:
+
+1. advances its state over the time that really elapsed since its last tick (explicit Euler with the
+   derivative of the last tick: the same step as the reference simulator with ``dt`` = tick);
+2. evaluates its observations and the neighbour terms ``sum_j a_ij (q_i - q_j)`` from the mailbox
+   (a neighbour not heard from yet is left out; the leader term counts once the leader is heard);
+3. computes its derivative and control, and returns the messages for its neighbours.
+
+The leader integrates its own dynamics the same way and sends ``x0`` (and ``u0``/``v0`` where the
+algorithm needs them) to the followers with ``b_i > 0``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.core.algorithms import Algorithm, State
+from agents.core.leader import LeaderModel
+from agents.core.params import Params
+from transport.wire import Message
+
+__all__ = ["FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
+
+
+@dataclass
+class MailboxEntry:
+    """The latest message from one sender."""
+
+    values: Mapping[str, np.ndarray]
+    stamp: float  # sender's simulated time
+    seq: int
+    received: float  # receiver's simulated time of arrival
+
+
+@dataclass
+class _Outbox:
+    run: str
+    src: str
+    seq: dict[str, int] = field(default_factory=dict)
+
+    def message(self, dst: str, now: float, fields: Mapping[str, np.ndarray]) -> Message:
+        n = self.seq.get(dst, 0)
+        self.seq[dst] = n + 1
+        return Message(self.run, self.src, dst, n, now, fields)
+
+
+class FollowerCore:
+    """Follower ``agent_id`` running ``algorithm`` with its own ``tau_i``, ``b_i`` and neighbour weights."""
+
+    def __init__(self, run: str, agent_id: str, algorithm: Algorithm, params: Params, b: float,
+                 neighbours: Mapping[str, float], x: np.ndarray, v: np.ndarray | None) -> None:
+        self.id, self.algorithm, self.params, self.b = agent_id, algorithm, params, float(b)
+        self.neighbours = dict(neighbours)
+        self.senders = frozenset(self.neighbours) | ({"leader"} if self.b > 0 else frozenset())
+        self.state: State = algorithm.initial_state(x, v, params)
+        self.mailbox: dict[str, MailboxEntry] = {}
+        self.stale = 0  # messages older (by seq) than what the mailbox holds, dropped
+        self.overwritten = 0  # mailbox values replaced before any tick used them
+        self._unused: set[str] = set()
+        self._outbox = _Outbox(run, agent_id)
+        self._last_tick: float | None = None
+        self._rate: State | None = None
+        self.last: dict[str, np.ndarray] = {}  # observations and u of the last tick (telemetry)
+
+    def on_message(self, msg: Message, now: float) -> bool:
+        """Keep ``msg`` if it is newer than what the mailbox holds from its sender. Returns whether kept."""
+        old = self.mailbox.get(msg.src)
+        if old is not None and msg.seq <= old.seq:
+            self.stale += 1
+            return False
+        if old is not None and msg.src in self._unused:
+            self.overwritten += 1
+        self.mailbox[msg.src] = MailboxEntry(msg.fields, msg.stamp, msg.seq, now)
+        self._unused.add(msg.src)
+        return True
+
+    def reset(self, x: np.ndarray, v: np.ndarray | None, now: float) -> None:
+        """Fresh start (crash + restart without resume): observers to zero, empty mailbox."""
+        self.state = self.algorithm.initial_state(x, v, self.params)
+        self.mailbox.clear()
+        self._unused.clear()
+        self._last_tick, self._rate = now, None
+
+    def tick(self, now: float) -> list[Message]:
+        """Advance to ``now`` and return this tick's messages to the neighbours."""
+        if self._rate is not None and self._last_tick is not None:
+            h = now - self._last_tick
+            self.state = {k: v + h * self._rate[k] for k, v in self.state.items()}
+        self._last_tick = now
+        alg, p = self.algorithm, self.params
+        leader_msg = self.mailbox.get("leader") if self.b > 0 else None
+        zero = np.zeros_like(self.state["x"])
+        leader = {q: leader_msg.values.get(q, zero) for q in ("x0", "u0", "v0")} if leader_msg else {}
+        b = self.b if leader_msg is not None else 0.0
+        leader = leader or {"x0": zero, "u0": zero, "v0": zero}
+        obs = alg.observe(self.state, leader, b, p)
+        nbr = {q: zero.copy() for q in alg.shared}
+        for j, a_ij in self.neighbours.items():
+            entry = self.mailbox.get(j)
+            if entry is None:
+                continue
+            for q in alg.shared:
+                nbr[q] += a_ij * (obs[q] - entry.values[q])
+        self._rate, u = alg.rhs(self.state, obs, nbr, leader, b, p)
+        self._unused.clear()
+        self.last = {**obs, "u": u}
+        shared = {q: obs[q] for q in alg.shared}
+        return [self._outbox.message(j, now, shared) for j in self.neighbours]
+
+    def ages(self, now: float) -> dict[str, float]:
+        """Age (``now`` − sender's stamp) of the value used from each sender heard so far."""
+        return {j: now - e.stamp for j, e in self.mailbox.items()}
+
+    def telemetry(self) -> dict[str, np.ndarray]:
+        """What the last tick saw and did, by the names of :data:`agents.core.reference.RECORDED`."""
+        out = {k: self.state[k] for k in ("x", "v", "d", "x0_hat", "u0_hat") if k in self.state}
+        out.update({k: v for k, v in self.last.items() if k in ("u", "x0_hat", "u0_hat", "v0_hat", "v_hat")})
+        return out
+
+
+class LeaderCore:
+    """The leader: its dynamics and input profile; sends ``fields`` to the followers it talks to."""
+
+    def __init__(self, run: str, model: LeaderModel, fields: tuple[str, ...], followers: Mapping[str, float]) -> None:
+        self.id, self.model, self.fields = "leader", model, fields
+        self.followers = [f for f, b in followers.items() if b > 0]
+        self.state: State = model.initial_state()
+        self._outbox = _Outbox(run, "leader")
+        self._last_tick: float | None = None
+        self._rate: State | None = None
+        self.last: dict[str, np.ndarray] = {}
+
+    def tick(self, now: float) -> list[Message]:
+        if self._rate is not None and self._last_tick is not None:
+            h = now - self._last_tick
+            self.state = {k: v + h * self._rate[k] for k, v in self.state.items()}
+        self._last_tick = now
+        u0 = self.model.u0(now)
+        self._rate = self.model.rhs(self.state, u0)
+        self.last = self.model.view(self.state, u0)
+        values = {q: self.last[q] for q in self.fields}
+        return [self._outbox.message(f, now, values) for f in self.followers]
+
+    def telemetry(self) -> dict[str, np.ndarray]:
+        return {"x0": self.last["x0"], "v0": self.last["v0"], "u0": self.last["u0"]}
+
+
+def cores_for(scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:  # noqa: ANN001 (Scenario)
+    """One core per agent of ``scenario``: ``{"leader": LeaderCore, "f1": FollowerCore, ...}``."""
+    g, alg = scenario.graph, scenario.algorithm
+    ids = g.ids
+    cores: dict[str, FollowerCore | LeaderCore] = {
+        "leader": LeaderCore(run, scenario.leader, alg.leader_fields, dict(zip(ids, g.b, strict=True)))}
+    for i, fid in enumerate(ids):
+        nbrs = {ids[j]: w for j, w in g.neighbours(i).items()}
+        v = None if scenario.v_init is None else scenario.v_init[i]
+        cores[fid] = FollowerCore(run, fid, alg, scenario.params.for_follower(i), g.b[i], nbrs,
+                                  scenario.x_init[i], v)
+    return cores

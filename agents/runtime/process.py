@@ -1,0 +1,124 @@
+"""``lftrack agent``: one agent as its own process over Zenoh (launched locally, in a container, or by hand).
+
+The agent opens its session, subscribes to its inbox and to the run's control key, declares its
+liveliness token, then waits for a coordinator's start message (``t0``, the shared start time) unless
+``t0`` is given. It stops at the end of the run, on SIGINT/SIGTERM, or when the coordinator that
+started it disappears; its session is always closed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import signal
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from agents.runtime.agent import cores_for
+from agents.runtime.loop import SystemClock, TickPlan, run_agent
+from agents.runtime.telemetry import TelemetryWriter
+from scenarios import Scenario
+from transport import keys
+
+__all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
+
+_log = logging.getLogger("lftrack.agent")
+
+
+class StartTimeout(RuntimeError):
+    """No coordinator sent the start message in time."""
+
+
+def control_key(run: str) -> str:
+    return f"{keys.PREFIX}/{run}/control/start"
+
+
+def coordinator_key(run: str) -> str:
+    return f"{keys.PREFIX}/{run}/control/coordinator"
+
+
+def encode_start(t0: float, duration: float, speed: float) -> bytes:
+    return msgpack.packb({"t0": t0, "duration": duration, "speed": speed})
+
+
+def _decode_start(payload: bytes) -> dict[str, float] | None:
+    try:
+        start = msgpack.unpackb(payload)
+        return {k: float(start[k]) for k in ("t0", "duration", "speed")}
+    except (ValueError, TypeError, KeyError, msgpack.UnpackException):
+        return None
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    run: str
+    agent_id: str
+    out: Path
+    t0: float | None = None  # start without a coordinator at this wall time
+    speed: float | None = None
+    duration: float | None = None
+    start_timeout: float = 120.0
+    seed: int = 0
+
+
+async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any) -> int:
+    """Run one agent to the end; returns a process exit code."""
+    from transport.zenoh_link import ZenohTransport
+
+    if opts.agent_id not in scenario.agent_ids:
+        raise ValueError(f"agent id {opts.agent_id!r} is not in scenario {scenario.name}: {scenario.agent_ids}")
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    transport = ZenohTransport.open(zenoh_options, loop)
+    try:
+        started: asyncio.Future[dict[str, float]] = loop.create_future()
+        coordinator_seen = False
+
+        def on_start(key: str, payload: bytes) -> None:
+            start = _decode_start(payload)
+            if start is not None and not started.done():
+                started.set_result(start)
+
+        def on_coordinator(key: str, alive: bool) -> None:
+            nonlocal coordinator_seen
+            coordinator_seen = coordinator_seen or alive
+            if not alive and coordinator_seen and started.done():
+                _log.warning("%s: the coordinator is gone; stopping", opts.agent_id)
+                stop.set()
+
+        transport.subscribe(control_key(opts.run), on_start)
+        transport.watch_tokens(coordinator_key(opts.run), on_coordinator)
+        transport.declare_token(keys.alive_key(opts.run, opts.agent_id))
+        if opts.t0 is not None:
+            start = {"t0": opts.t0, "duration": opts.duration or scenario.duration,
+                     "speed": opts.speed or scenario.runtime.speed}
+        else:
+            waiter = asyncio.ensure_future(stop.wait())
+            done, _ = await asyncio.wait({started, waiter}, timeout=opts.start_timeout,
+                                         return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            if stop.is_set():
+                return 130
+            if not done:
+                raise StartTimeout(f"{opts.agent_id}: no start message on {control_key(opts.run)} within "
+                                   f"{opts.start_timeout:g} s; is the coordinator (lftrack run / collect) up?")
+            start = started.result()
+        rt = scenario.runtime
+        index = scenario.agent_ids.index(opts.agent_id)
+        plan = TickPlan(t0=start["t0"], rate_hz=rt.rate_of(opts.agent_id), duration=start["duration"],
+                        speed=start["speed"], jitter=rt.jitter, seed=opts.seed * 1000 + index)
+        core = cores_for(scenario, opts.run)[opts.agent_id]
+        with TelemetryWriter(opts.out / f"{opts.agent_id}.telemetry") as telemetry:
+            telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, **start})
+            await run_agent(core, transport, plan, run=opts.run, telemetry=telemetry, clock=SystemClock(),
+                            stop=stop)
+            if stop.is_set():
+                telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early"})
+        return 0
+    finally:
+        transport.close()

@@ -1,0 +1,131 @@
+"""Per-agent telemetry: append-only msgpack records, flushed at least every second; merged after a run.
+
+A record is a map with ``"k"`` (kind) and ``"t"`` (the agent's simulated time):
+
+- ``{"k": "tick", "t": .., "late": wall s, "v": {name: [floats]}, "age": {sender: s}}`` every tick;
+- ``{"k": "event", "t": .., "what": str, ...}`` for anything worth a line in the run record;
+- ``{"k": "stats", "t": .., ...}`` counters at the end (and on a clean stop).
+
+A crash loses at most the unflushed tail; :func:`read_records` ignores a truncated last record.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import msgpack
+import numpy as np
+
+__all__ = ["TelemetryWriter", "merge", "read_records", "tick_record"]
+
+
+def tick_record(t: float, values: Mapping[str, np.ndarray], *, late: float = 0.0,
+                ages: Mapping[str, float] | None = None) -> dict[str, Any]:
+    return {"k": "tick", "t": t, "late": late, "v": {k: np.asarray(v, dtype=float).tolist() for k, v in values.items()},
+            "age": dict(ages or {})}
+
+
+class TelemetryWriter:
+    """Append records to ``path``; flushes when ``flush_every`` wall seconds have passed, and on close."""
+
+    def __init__(self, path: Path, *, flush_every: float = 0.5, wall: Callable[[], float] = time.monotonic) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file: BinaryIO | None = open(self.path, "ab")  # noqa: SIM115 (owned until close)
+        self._pack = msgpack.Packer(use_bin_type=True).pack
+        self._wall, self._every = wall, flush_every
+        self._last_flush = wall()
+        self.records = 0
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        if self._file is None:
+            raise ValueError(f"telemetry {self.path} is closed")
+        self._file.write(self._pack(record))
+        self.records += 1
+        now = self._wall()
+        if now - self._last_flush >= self._every:
+            self.flush()
+            self._last_flush = now
+
+    def flush(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.flush()
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> TelemetryWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """All complete records of a telemetry file (a truncated tail from a crash is dropped)."""
+    out: list[dict[str, Any]] = []
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=False)
+    unpacker.feed(Path(path).read_bytes())
+    try:
+        for rec in unpacker:
+            if isinstance(rec, dict):
+                out.append(rec)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError):
+        pass
+    return out
+
+
+def _series(records: Iterable[Mapping[str, Any]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    ticks = [r for r in records if r.get("k") == "tick"]
+    t = np.array([r["t"] for r in ticks], dtype=float)
+    names = sorted({n for r in ticks for n in r["v"]})
+    values = {n: np.array([r["v"].get(n, [np.nan]) for r in ticks], dtype=float) for n in names}
+    return t, values
+
+
+def _resample(t: np.ndarray, y: np.ndarray, grid: np.ndarray, hold: float) -> np.ndarray:
+    """Linear interpolation per component; the end values are held for ``hold`` s, NaN beyond."""
+    out = np.full((grid.size, y.shape[1]), np.nan)
+    if t.size == 0:
+        return out
+    order = np.argsort(t, kind="stable")
+    t, y = t[order], y[order]
+    inside = (grid >= t[0] - hold) & (grid <= t[-1] + hold)
+    if hold > 0 and t.size > 1:  # no interpolation across an outage (crash, partition of telemetry)
+        idx = np.clip(np.searchsorted(t, grid), 1, t.size - 1)
+        inside &= (t[idx] - t[idx - 1]) <= 5 * hold
+    for k in range(y.shape[1]):
+        out[inside, k] = np.interp(grid[inside], t, y[:, k])
+    return out
+
+
+def merge(records: Mapping[str, list[dict[str, Any]]], followers: list[str], grid: np.ndarray, *,
+          hold: float = 0.0) -> dict[str, np.ndarray]:
+    """Per-agent tick records → one time series on ``grid`` (the contract of ``agents.analysis``).
+
+    Values are interpolated linearly between an agent's ticks; its first and last values are held for
+    ``hold`` simulated seconds (about a tick) so the grid's ends are covered. Gaps stay NaN.
+    """
+    ts: dict[str, np.ndarray] = {"t": grid}
+    t, values = _series(records.get("leader", []))
+    for name in ("x0", "v0", "u0"):
+        if name in values:
+            ts[name] = _resample(t, values[name], grid, hold)
+    per: dict[str, list[np.ndarray]] = {}
+    for fid in followers:
+        t, values = _series(records.get(fid, []))
+        for name, y in values.items():
+            per.setdefault(name, []).append(_resample(t, y, grid, hold))
+        for name in per:
+            if name not in values:
+                per[name].append(np.full((grid.size, ts["x0"].shape[1] if "x0" in ts else 1), np.nan))
+    for name, cols in per.items():
+        if len(cols) == len(followers):
+            ts[name] = np.stack(cols, axis=1)
+    return ts

@@ -1,0 +1,158 @@
+"""Zenoh specifics: config building, endpoints, QoS paths, clean exit, import discipline."""
+
+from __future__ import annotations
+
+import ast
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.transport.conftest import Recorder
+from transport.errors import BrokenTransportError
+from transport.keys import data_key, inbox_key
+from transport.zenoh_link import (
+    DEFAULT_ZENOH_RUNTIME,
+    TUNED_CONFIG,
+    ZenohOptions,
+    ZenohTransport,
+    free_tcp_endpoint,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def get(config: Any, key: str) -> Any:
+    """A config value, decoded (``Config.get_json`` returns JSON text)."""
+    return json.loads(config.get_json(key))
+
+
+def test_tuned_defaults_then_flags_then_cfg_overrides() -> None:
+    options = ZenohOptions(
+        connect=["tcp/127.0.0.1:7447"], listen=["tcp/127.0.0.1:0"], cfg=["transport/link/tx/lease:5000"]
+    )
+    config = options.build_config()
+    assert get(config, "scouting/multicast/enabled") is False
+    assert get(config, "scouting/delay") == int(TUNED_CONFIG["scouting/delay"])
+    assert get(config, "transport/link/tx/lease") == 5000  # --cfg wins over the tuned value
+    assert get(config, "connect/endpoints") == ["tcp/127.0.0.1:7447"]
+    assert get(config, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    assert get(config, "mode") == "peer"
+    assert get(config, "connect/retry")["period_init_ms"] == 250
+
+
+def test_config_file_replaces_the_tuned_defaults(tmp_path: Path) -> None:
+    path = tmp_path / "z.json5"
+    path.write_text('{ mode: "peer", scouting: { delay: 777 } }  // a JSON5 comment\n')
+    config = ZenohOptions(mode="client", config_file=str(path)).build_config()
+    assert get(config, "scouting/delay") == 777
+    assert get(config, "transport/link/tx/lease") == 10000  # zenoh's default, not ours
+    assert get(config, "mode") == "client"  # explicit flags still apply
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [
+        (ZenohOptions(mode="router"), "mode must be"),  # type: ignore[arg-type]
+        (ZenohOptions(cfg=["no-colon"]), "KEY:VALUE"),
+        (ZenohOptions(cfg=["no/such/key:1"]), "unknown key"),
+        (ZenohOptions(listen=["bogus"]), "listen/endpoints"),
+        (ZenohOptions(config_file="/nonexistent/z.json5"), "cannot load"),
+    ],
+)
+def test_bad_options_raise_value_error(options: ZenohOptions, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        options.build_config()
+
+
+@pytest.mark.asyncio
+async def test_open_failure_is_a_broken_transport_error() -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        options = ZenohOptions(listen=[f"tcp/127.0.0.1:{busy.getsockname()[1]}"])
+        with pytest.raises(BrokenTransportError, match="Address already in use"):
+            ZenohTransport.open(options, asyncio.get_running_loop())
+
+
+def test_free_tcp_endpoint_is_bindable() -> None:
+    endpoint = free_tcp_endpoint()
+    assert endpoint.startswith("tcp/127.0.0.1:")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", int(endpoint.rsplit(":", 1)[1])))
+
+
+def test_zenoh_runtime_default_is_exported() -> None:
+    assert os.environ.get("ZENOH_RUNTIME")  # set by us, or by the user before import
+    assert "worker_threads" in DEFAULT_ZENOH_RUNTIME
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(30)
+async def test_reliable_publish_reaches_subscribers() -> None:
+    loop = asyncio.get_running_loop()
+    endpoint = free_tcp_endpoint()
+    a = ZenohTransport.open(ZenohOptions(listen=[endpoint]), loop)
+    b = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()], connect=[endpoint]), loop)
+    try:
+        rec = Recorder()
+        b.subscribe(inbox_key("z", "f1"), rec)
+        key = data_key("z", "leader", "f1")
+        await rec.wait(lambda calls: bool(calls), poke=lambda: a.reliable_publish(key, b"telemetry"))
+        assert rec.calls[0] == (key, b"telemetry")
+        assert a.statistics().published >= 1
+    finally:
+        a.close()
+        b.close()
+
+
+EXIT_SCRIPT = """
+import asyncio
+from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+
+async def main():
+    t = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()]), asyncio.get_running_loop())
+    t.subscribe("lftrack/**", lambda key, payload: None)
+    t.watch_tokens("lftrack/**", lambda key, alive: None)
+    t.declare_token("lftrack/x/alive/f1")
+    return t  # never closed: the exit hook must do it
+
+kept = asyncio.run(main())
+print("done", flush=True)
+"""
+
+
+@pytest.mark.timeout(60)
+def test_process_with_open_subscriber_exits_promptly() -> None:
+    start = time.monotonic()
+    proc = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(EXIT_SCRIPT)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "done"
+    assert time.monotonic() - start < 20
+
+
+def test_only_zenoh_link_imports_zenoh() -> None:
+    importers = []
+    for path in sorted((REPO / "transport").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module]
+            if any(name == "zenoh" or name.startswith("zenoh.") for name in names):
+                importers.append(path.name)
+    assert set(importers) == {"zenoh_link.py"}
