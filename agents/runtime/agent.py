@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from agents.core.algorithms import Algorithm, State
 from agents.core.leader import LeaderModel
 from agents.core.params import Params
 from transport.wire import Message
+
+if TYPE_CHECKING:
+    pass
 
 __all__ = ["FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
 
@@ -151,7 +155,7 @@ class LeaderCore:
         return {"x0": self.last["x0"], "v0": self.last["v0"], "u0": self.last["u0"]}
 
 
-def cores_for(scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:  # noqa: ANN001 (Scenario)
+def cores_for(scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:
     """One core per agent of ``scenario``: ``{"leader": LeaderCore, "f1": FollowerCore, ...}``."""
     g, alg = scenario.graph, scenario.algorithm
     ids = g.ids

@@ -6,12 +6,13 @@ Used by ``lftrack run`` (local processes) and ``lftrack collect`` (compose stack
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections.abc import Mapping
 from typing import Any
 
 from agents.progress import Progress
-from agents.runtime.process import coordinator_key, control_key, encode_start
+from agents.runtime.process import control_key, coordinator_key, encode_start
 from transport import keys
 
 __all__ = ["Coordinator", "PresenceTimeout"]
@@ -58,10 +59,8 @@ class Coordinator:
                 raise PresenceTimeout(f"agents {missing} did not appear within {timeout:g} s on "
                                       f"{keys.alive_pattern(self.run)}; check their endpoints and logs")
             self._changed.clear()
-            try:
+            with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._changed.wait(), min(remaining, 0.5))
-            except TimeoutError:
-                pass
 
     async def start_and_follow(self) -> None:
         """Hand out ``t0``, then show progress until the run's end in simulated time."""

@@ -1,0 +1,101 @@
+"""``lftrack run``: the paper's scenarios as separate processes over real Zenoh on loopback.
+
+Tolerances. The distributed run is compared with the ideal graph integrated by Euler at the agents'
+tick (10 ms). An agent can only use what its neighbours sent at their last tick, so every exchanged
+estimate is up to one tick (plus delivery and scheduling jitter) older than in the ideal step, and the
+first tick runs with an empty mailbox. The sliding-mode input observer reacts to that staleness with
+larger chattering, d_i grows faster, and the trajectories drift apart during the transient. Measured on
+this 2-core machine at speed 4 (loaded): first order max |x - x_ideal| 0.41, RMS 0.16, tracking error
+0.43 over the last 20 s; second order RMS 0.78, tracking error 0.02 at t = 60 s. The same gaps appear in
+a deterministic lock-step run of the agent cores with one-tick delays (no network at all), so they are
+the price of message passing at 100 Hz, not of Zenoh. The bounds below leave about 2x margin.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import scenarios
+from agents.analysis.timeseries_io import load_npz
+from agents.runtime.launch import run_to_dir
+
+pytestmark = [pytest.mark.integration]
+
+SPEED = 4.0  # 60 simulated seconds in 15 wall seconds
+
+
+@pytest.mark.parametrize(("name", "final_bound", "dev_rms"), [
+    ("paper-first-order", 0.3, 0.35),
+    ("paper-second-order", 0.3, 1.5),
+])
+def test_paper_scenario_over_zenoh_tracks_and_stays_close_to_ideal(tmp_path: Path, name: str, final_bound: float,
+                                                                  dev_rms: float) -> None:
+    scenario = scenarios.load(name)
+    out = tmp_path / "run"
+    metrics = run_to_dir(scenario, out, speed=SPEED)
+    assert json.loads((out / "status.json").read_text())["state"] == "complete"
+    ts, _ = load_npz(out / "timeseries.npz")
+    err = np.nanmax(np.abs(ts["x"] - ts["x0"][:, None, :]), axis=(1, 2))
+    t = ts["t"]
+    final = err[t >= t[-1] - 5.0].max()
+    assert final < final_bound, f"tracking error over the last 5 s: {final:.3f}"  # every follower tracks
+    assert final < 0.2 * err[t <= 1.0].max()  # and it came down from the initial offsets
+    dev = metrics["deviation_from_ideal"]["x"]
+    assert dev["rms"] < dev_rms, dev
+    net = metrics["network"]
+    for agent, stats in net["agents"].items():
+        assert stats["ticks"] > 0.9 * scenario.duration * 100, agent
+        assert stats["rejected"] == {}, agent
+    for link, counts in net["links"].items():
+        assert counts["received"] >= 0.95 * counts["sent"], link
+    for png in ("figure3.png" if scenario.algorithm.order == 1 else "figure4.png", "errors.png"):
+        assert (out / png).stat().st_size > 10_000
+
+
+def _agent_pids(marker: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if marker in cmdline and " agent " in cmdline:
+                pids.append(int(entry.name))
+    return pids
+
+
+def test_sigint_to_the_launcher_leaves_no_agent_and_says_so(tmp_path: Path) -> None:
+    out = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "run", "paper-first-order", "--out", str(out),
+                             "--speed", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # wait until the agents are ticking
+            telemetry = list((out / "agents").glob("*.telemetry")) if (out / "agents").exists() else []
+            if len(telemetry) == 6 and all(p.stat().st_size > 0 for p in telemetry):
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("the agents never started")
+        assert len(_agent_pids(str(out))) == 6
+        os.kill(proc.pid, signal.SIGINT)
+        output, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, output.decode()
+    assert _agent_pids(str(out)) == []
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "interrupted" and "SIGINT" in status["detail"]
+    assert not (out / "metrics.json").exists()
