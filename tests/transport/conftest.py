@@ -1,70 +1,13 @@
-"""Fixtures for the transport tests: one factory of connected transports per implementation."""
+"""Fixtures for the transport tests: one network of connected transports per implementation."""
 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator, Callable
-from contextlib import suppress
-from typing import Any, Protocol
+from collections.abc import AsyncIterator
 
 import pytest
 import pytest_asyncio
-
-from transport.base import Transport
-from transport.memory import MemoryBus
-
-
-class Network(Protocol):
-    """Opens transports that can all reach each other; closes the leftovers at teardown."""
-
-    kind: str
-
-    def open(self) -> Transport: ...
-
-    def close_all(self) -> None: ...
-
-
-class MemoryNetwork:
-    kind = "memory"
-
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        self._bus = MemoryBus(loop)
-        self._opened: list[Transport] = []
-
-    def open(self) -> Transport:
-        transport = self._bus.connect(f"t{len(self._opened)}")
-        self._opened.append(transport)
-        return transport
-
-    def close_all(self) -> None:
-        for transport in self._opened:
-            transport.close()
-
-
-class ZenohNetwork:
-    """Peers on loopback, explicit tcp endpoints, no multicast; each new peer dials all others."""
-
-    kind = "zenoh"
-
-    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
-
-        self._loop = loop
-        self._options, self._cls, self._free = ZenohOptions, ZenohTransport, free_tcp_endpoint
-        self._endpoints: list[str] = []
-        self._opened: list[Transport] = []
-
-    def open(self) -> Transport:
-        endpoint = self._free()
-        options = self._options(listen=[endpoint], connect=list(self._endpoints))
-        transport = self._cls.open(options, self._loop)
-        self._endpoints.append(endpoint)
-        self._opened.append(transport)
-        return transport
-
-    def close_all(self) -> None:
-        for transport in self._opened:
-            transport.close()
+from transport_testkit import MemoryNetwork, Network, ZenohNetwork
 
 
 @pytest_asyncio.fixture(params=["memory", "zenoh"])
@@ -76,33 +19,3 @@ async def network(request: pytest.FixtureRequest) -> AsyncIterator[Network]:
         yield net
     finally:
         net.close_all()
-
-
-class Recorder:
-    """A handler that records its calls and lets a test await a condition on them."""
-
-    def __init__(self) -> None:
-        self.calls: list[tuple[Any, ...]] = []
-        self._changed = asyncio.Event()
-
-    def __call__(self, *args: Any) -> None:
-        self.calls.append(args)
-        self._changed.set()
-
-    async def wait(
-        self, condition: Callable[[list[tuple[Any, ...]]], bool], timeout: float = 5.0, *, poke: Any = None
-    ) -> None:
-        """Wait until ``condition(calls)``; call ``poke()`` every 20 ms meanwhile (e.g. republish)."""
-        async with asyncio.timeout(timeout):
-            while not condition(self.calls):
-                if poke is not None:
-                    poke()
-                self._changed.clear()
-                with suppress(TimeoutError):  # the 20 ms poke period elapsed
-                    await asyncio.wait_for(self._changed.wait(), 0.02 if poke is not None else None)
-
-
-@pytest.fixture
-def recorder_factory() -> Callable[[], Recorder]:
-    """Make fresh :class:`Recorder` handlers."""
-    return Recorder

@@ -8,11 +8,10 @@ within one sender's stream is what makes "nothing else arrived" checkable withou
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
 
 import pytest
+from transport_testkit import Network, Recorder
 
-from tests.transport.conftest import Network, Recorder
 from transport.base import Transport, TransportStatistics
 from transport.errors import ClosedTransportError, InvalidKeyError
 from transport.keys import alive_key, alive_pattern, data_key, inbox_key
@@ -20,7 +19,6 @@ from transport.keys import alive_key, alive_pattern, data_key, inbox_key
 pytestmark = [pytest.mark.asyncio, pytest.mark.timeout(30)]
 
 RUN = "contract"
-Factory = Callable[[], Recorder]
 
 
 async def route_up(sender: Transport, key: str, rec: Recorder) -> None:
@@ -34,9 +32,9 @@ async def test_implements_protocol(network: Network) -> None:
     assert transport.statistics() == TransportStatistics(0, 0, 0, 0)
 
 
-async def test_delivery_on_the_right_key_only(network: Network, recorder_factory: Factory) -> None:
+async def test_delivery_on_the_right_key_only(network: Network) -> None:
     leader, f1, f2 = network.open(), network.open(), network.open()
-    rec1, rec2 = recorder_factory(), recorder_factory()
+    rec1, rec2 = Recorder(), Recorder()
     f1.subscribe(inbox_key(RUN, "f1"), rec1)
     f2.subscribe(inbox_key(RUN, "f2"), rec2)
     to_f1, to_f2 = data_key(RUN, "leader", "f1"), data_key(RUN, "leader", "f2")
@@ -53,9 +51,9 @@ async def test_delivery_on_the_right_key_only(network: Network, recorder_factory
     assert all(key == to_f2 for key, _ in rec2.calls)
 
 
-async def test_wildcard_inbox_matches_every_sender(network: Network, recorder_factory: Factory) -> None:
+async def test_wildcard_inbox_matches_every_sender(network: Network) -> None:
     leader, f1, f2 = network.open(), network.open(), network.open()
-    inbox, everything = recorder_factory(), recorder_factory()
+    inbox, everything = Recorder(), Recorder()
     f1.subscribe(inbox_key(RUN, "f1"), inbox)
     f1.subscribe(f"lftrack/{RUN}/**", everything)
     from_leader, from_f2 = data_key(RUN, "leader", "f1"), data_key(RUN, "f2", "f1")
@@ -87,15 +85,15 @@ async def test_handlers_run_on_the_loop_thread_never_inside_publish(network: Net
     assert set(threads) == {loop_thread}
 
 
-async def test_liveliness_appears_and_disappears_on_close(network: Network, recorder_factory: Factory) -> None:
+async def test_liveliness_appears_and_disappears_on_close(network: Network) -> None:
     early_watcher, agent = network.open(), network.open()
-    early = recorder_factory()
+    early = Recorder()
     early_watcher.watch_tokens(alive_pattern(RUN), early)
     key = alive_key(RUN, "f1")
     agent.declare_token(key)
     agent.declare_token(key)  # idempotent
     await early.wait(lambda calls: (key, True) in calls)
-    late_watcher, late = network.open(), recorder_factory()
+    late_watcher, late = network.open(), Recorder()
     late_watcher.watch_tokens(alive_pattern(RUN), late)
     await late.wait(lambda calls: (key, True) in calls)  # history: reported though declared before
     agent.close()
@@ -105,9 +103,9 @@ async def test_liveliness_appears_and_disappears_on_close(network: Network, reco
     assert late.calls == [(key, True), (key, False)]
 
 
-async def test_shared_token_disappears_with_its_last_holder(network: Network, recorder_factory: Factory) -> None:
+async def test_shared_token_disappears_with_its_last_holder(network: Network) -> None:
     watcher, first, second = network.open(), network.open(), network.open()
-    rec = recorder_factory()
+    rec = Recorder()
     watcher.watch_tokens(alive_pattern(RUN), rec)
     shared, own = alive_key(RUN, "leader"), alive_key(RUN, "f1")
     first.declare_token(shared)  # released before `own` on close: same stream, same order
@@ -122,9 +120,9 @@ async def test_shared_token_disappears_with_its_last_holder(network: Network, re
     assert rec.calls.count((shared, True)) == 1
 
 
-async def test_statistics_count_messages_and_bytes(network: Network, recorder_factory: Factory) -> None:
+async def test_statistics_count_messages_and_bytes(network: Network) -> None:
     sender, receiver = network.open(), network.open()
-    rec = recorder_factory()
+    rec = Recorder()
     key = data_key(RUN, "f1", "f2")
     receiver.subscribe(inbox_key(RUN, "f2"), rec)
     await route_up(sender, key, rec)

@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from transport_testkit import Recorder
 
-from tests.transport.conftest import Recorder
 from transport.errors import BrokenTransportError
 from transport.keys import data_key, inbox_key
 from transport.zenoh_link import (
