@@ -43,12 +43,13 @@ __all__ = [
     "check_envelope",
     "decode",
     "encode",
+    "trusted_message",
 ]
 
 SCHEMA_VERSION = 1
 MAX_DIM = 3
-#: Estimate names a message may carry (the paper's leader signals, their estimates, and x_i).
-FIELD_NAMES: frozenset[str] = frozenset({"x0", "v0", "u0", "x0_hat", "v0_hat", "u0_hat", "x"})
+#: Estimate names a message may carry (the leader signals, their estimates, and x_i, v_i for the baselines).
+FIELD_NAMES: frozenset[str] = frozenset({"x0", "v0", "u0", "x0_hat", "v0_hat", "u0_hat", "x", "v"})
 _KEYS = frozenset({"v", "r", "s", "d", "n", "t", "f"})
 _U64 = 2**64
 _F64 = np.dtype("<f8")
@@ -270,3 +271,11 @@ def check_envelope(msg: Message, *, key: str, run: str, me: str, neighbours: Col
         raise WireError("wrong_dst", f"message for {msg.dst!r} delivered to {me!r}")
     if msg.src not in neighbours:
         raise WireError("not_neighbour", f"{msg.src!r} is not an in-neighbour of {me!r}")
+
+
+def trusted_message(run: str, src: str, dst: str, seq: int, stamp: float,
+                    fields: Mapping[str, np.ndarray]) -> Message:
+    """A :class:`Message` from a sender that already holds valid parts (ids checked once, fields float64
+    vectors of one dim from the core algebra): skips the ~9 µs of validation and copying of ``Message()``.
+    The receiver still decodes strictly, so a bug here cannot get past the wire."""
+    return _trusted_message(run, src, dst, seq, float(stamp), fields)

@@ -24,7 +24,8 @@ import numpy as np
 from agents.core.algorithms import Algorithm, State
 from agents.core.leader import LeaderModel
 from agents.core.params import Params
-from transport.wire import Message
+from transport.keys import validate_agent_id, validate_run_id
+from transport.wire import Message, trusted_message
 
 if TYPE_CHECKING:
     pass
@@ -44,14 +45,23 @@ class MailboxEntry:
 
 @dataclass
 class _Outbox:
+    """Sequence numbers per destination; ids are validated once here, so messages are built unchecked."""
+
     run: str
     src: str
     seq: dict[str, int] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        validate_run_id(self.run)
+        validate_agent_id(self.src)
+
     def message(self, dst: str, now: float, fields: Mapping[str, np.ndarray]) -> Message:
-        n = self.seq.get(dst, 0)
+        n = self.seq.get(dst)
+        if n is None:
+            validate_agent_id(dst)
+            n = 0
         self.seq[dst] = n + 1
-        return Message(self.run, self.src, dst, n, now, fields)
+        return trusted_message(self.run, self.src, dst, n, now, fields)
 
 
 class FollowerCore:

@@ -53,7 +53,9 @@ def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mappi
                                    "p95": float(np.percentile(period, 95)) if period.size else None},
             "late_p95_s": float(np.percentile(late, 95)) if late.size else None,
             "missed_ticks": int(stats.get("missed", 0)),
-            "on_time_fraction": float(np.mean(late <= 0.5 * nominal)) if late.size else None,
+            # a tick is on time if it started within half a period of its slot; skipped slots count as late
+            "on_time_fraction": (float(np.sum(late <= 0.5 * nominal) / (late.size + int(stats.get("missed", 0))))
+                                 if late.size else None),
             "received": stats.get("received", {}),
             "rejected": stats.get("rejected", {}),
             "stale": stats.get("stale", 0),

@@ -1,0 +1,142 @@
+"""Deterministic virtual-time runs: the real agent cores, codec and checks, on a discrete-event scheduler.
+
+Every agent is a :class:`~agents.runtime._virtual_agent.VirtualAgent` on one :class:`VirtualScheduler`
+(simulated seconds), connected through a :class:`~transport.memory.MemoryBus` and a shared
+:class:`~transport.faults.FaultInjector`, so each message is encoded, faulted, delivered, decoded and
+checked exactly as on the real path. Nothing reads a clock; all randomness comes from ``seed``:
+
+- tick jitter of agent ``i`` (index in ``scenario.agent_ids``): ``SeedSequence([seed, 0, i])``;
+- link faults: ``seed`` itself, or mixed with the scenario's ``network.seed`` when it has one.
+
+Same scenario, faults and seed → bit-identical records and time series. A run leaves the same run
+directory as ``lftrack run`` (:func:`agents.runtime.results.write_distributed_run`, ``kind = "virtual"``),
+plus ``faults.json`` (model, seeds, counters) and ``fault_events.jsonl`` (every injected fault).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.progress import Progress
+from agents.rundir import RunDir, scenario_record
+from agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
+from agents.runtime.agent import cores_for
+from agents.runtime.results import write_distributed_run
+from agents.runtime.telemetry import TelemetryWriter
+from scenarios import Scenario
+from transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition
+from transport.memory import MemoryBus
+
+__all__ = ["VirtualRun", "VirtualScheduler", "fault_model_of", "run_virtual", "run_virtual_to_dir",
+           "simulate_virtual"]
+
+
+@dataclass(frozen=True)
+class VirtualRun:
+    """What a virtual run produced."""
+
+    records: dict[str, list[dict[str, Any]]]  # per agent: tick / event / stats records
+    fault_events: list[dict[str, Any]]  # every injected fault: {"t", "link", "kind", ...}
+    fault_statistics: FaultStatistics
+    link_statistics: dict[str, dict[str, int]]
+    model: FaultModel
+    seed: int
+    fault_seed: int
+    duration: float
+
+
+def fault_model_of(scenario: Scenario, faults: FaultModel | None = None) -> FaultModel:
+    """``faults``, or the scenario's own ``[network]`` table parsed (``FaultModel.none()`` when absent)."""
+    if faults is not None:
+        return faults
+    return FaultModel.from_spec(scenario.network, agents=scenario.agent_ids, source=scenario.source)
+
+
+def _fault_seed(seed: int, model: FaultModel) -> int:
+    if model.seed is None:
+        return seed
+    return int(np.random.SeedSequence([seed, model.seed]).generate_state(1, np.uint64)[0] >> 1)
+
+
+def _partition_events(agents: dict[str, VirtualAgent], part: Partition, what: str) -> None:
+    for a, agent in agents.items():
+        cut = sorted({b for b in agents if b != a and (part.cuts(a, b) or part.cuts(b, a))})
+        if cut and agent.up:
+            agent.event(what, peers=cut, start=part.start, end=part.end)
+
+
+def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int = 0, duration: float | None = None,
+                     faults: FaultModel | None = None, progress: bool = True) -> VirtualRun:
+    """Run ``scenario`` in virtual time with ``faults`` (default: the scenario's ``[network]``)."""
+    model = fault_model_of(scenario, faults)
+    duration = float(duration or scenario.duration)
+    sched = VirtualScheduler()
+    bus = MemoryBus(sched)
+    events: list[dict[str, Any]] = []
+    fault_seed = _fault_seed(seed, model)
+    injector = FaultInjector(model, seed=fault_seed, clock=sched.now, events=events.append)
+    rt = scenario.runtime
+    agents = {
+        a: VirtualAgent(core, run=run_id, rate=rt.rate_of(a), jitter=rt.jitter, duration=duration,
+                        offset=model.clock_offset(a), rng=np.random.default_rng(np.random.SeedSequence([seed, 0, i])),
+                        sched=sched, bus=bus, model=model, injector=injector)
+        for i, (a, core) in enumerate(cores_for(scenario, run_id).items())}
+    for agent in agents.values():
+        agent.start()
+    for crash in model.crashes:
+        sched.call_at(crash.at, partial(agents[crash.agent].crash, crash))
+    for part in model.partitions:
+        sched.call_at(part.start, partial(_partition_events, agents, part, "partition_start"))
+        sched.call_at(part.end, partial(_partition_events, agents, part, "partition_end"))
+    with np.errstate(all="ignore"), Progress(duration, f"virtual {scenario.name}", enabled=None if progress
+                                                 else False) as bar:
+        t = 0.0
+        while sched.pending:
+            t += 1.0
+            sched.run_until(t)
+            bar.update(min(t, duration))
+    for agent in agents.values():
+        agent.records.append(agent.stats())
+    return VirtualRun({a: agent.records for a, agent in agents.items()}, events, injector.statistics(),
+                      {k: dict(v) for k, v in injector.link_statistics().items()}, model, seed, fault_seed, duration)
+
+
+def run_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int = 0, duration: float | None = None,
+                faults: FaultModel | None = None) -> dict[str, list[dict[str, Any]]]:
+    """Per-agent records of a virtual run (the telemetry format of real runs)."""
+    return simulate_virtual(scenario, run_id=run_id, seed=seed, duration=duration, faults=faults).records
+
+
+def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, Any]:
+    """A virtual run → the run directory at ``out`` (same files as ``lftrack run``). Returns the metrics.
+
+    Keywords are those of :func:`simulate_virtual`. The metrics gain ``virtual`` (seeds, wall time,
+    speed-up) and ``faults`` (what was injected).
+    """
+    out = Path(out)
+    with RunDir(out, "virtual") as rundir:
+        rundir.write_json("scenario.json", scenario_record(scenario))
+        started = time.perf_counter()  # reporting only: the run itself never reads a clock
+        result = simulate_virtual(scenario, **kw)
+        wall = time.perf_counter() - started
+        for agent, records in result.records.items():
+            with TelemetryWriter(out / "agents" / f"{agent}.telemetry") as writer:
+                for record in records:
+                    writer.write(record)
+        faults = {"model": result.model.to_spec(), "seed": result.seed, "fault_seed": result.fault_seed,
+                  "statistics": result.fault_statistics._asdict(), "links": result.link_statistics}
+        rundir.write_json("faults.json", faults)
+        with open(out / "fault_events.jsonl", "w", encoding="utf-8") as f:
+            f.writelines(json.dumps(e, sort_keys=True) + "\n" for e in result.fault_events)
+        extra = {"virtual": {"seed": result.seed, "fault_seed": result.fault_seed, "wall_s": wall,
+                             "speedup": result.duration / wall if wall > 0 else None},
+                 "faults": {"statistics": faults["statistics"], "links": result.link_statistics}}
+        return write_distributed_run(rundir, scenario, result.records, kind="virtual", duration=result.duration,
+                                     extra=extra)

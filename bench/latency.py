@@ -1,0 +1,149 @@
+"""Publish → neighbour's mailbox latency through lftrack's stack, next to raw Zenoh ping-pong, same run.
+
+Two processes on loopback, explicit endpoints, no multicast. Both paths are measured as round trips
+(one clock, no cross-process clock error) and reported as one-way = RTT / 2:
+
+- raw:       ping ``put`` → pong's zenoh callback re-``put``s the bytes → ping's callback.
+- framework: an agent's message is encoded, published through ``ZenohTransport`` (DROP, express),
+  delivered to the neighbour's asyncio loop, decoded, checked (``check_envelope``) and stored in a
+  ``FollowerCore`` mailbox, which then answers the same way; the ping side decodes the answer.
+
+Blocks of raw and framework samples alternate so machine noise hits both alike.
+
+    python bench/latency.py [--samples 2000] [--blocks 4] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import scenarios
+from agents.runtime.agent import cores_for
+from transport import keys
+from transport.wire import Message, check_envelope, decode, encode
+from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+
+RUN = "bench"
+
+
+def main() -> None:
+    args = parse_args()
+    if args.role == "pong":
+        asyncio.run(pong(args.endpoint))
+        return
+    endpoint = free_tcp_endpoint()
+    pong_proc = subprocess.Popen([sys.executable, __file__, "--role", "pong", "--endpoint", endpoint])
+    try:
+        result = asyncio.run(ping(endpoint, args.samples, args.blocks))
+    finally:
+        pong_proc.terminate()
+        pong_proc.wait(10)
+    raw, fw = np.array(result["raw"]), np.array(result["framework"])
+    table = {name: {"p50_us": float(np.percentile(a, 50)) / 2e3, "p99_us": float(np.percentile(a, 99)) / 2e3,
+                    "samples": int(a.size)} for name, a in (("raw_zenoh", raw), ("framework", fw))}
+    table["ratio_p50"] = table["framework"]["p50_us"] / table["raw_zenoh"]["p50_us"]
+    print("| path | one-way p50 (µs) | one-way p99 (µs) | samples |\n|---|---|---|---|")
+    for name in ("raw_zenoh", "framework"):
+        row = table[name]
+        print(f"| {name} | {row['p50_us']:.1f} | {row['p99_us']:.1f} | {row['samples']} |")
+    print(f"framework / raw median: {table['ratio_p50']:.2f} (target <= 1.5)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(table, indent=2))
+
+
+async def pong(endpoint: str) -> None:
+    loop = asyncio.get_running_loop()
+    transport = ZenohTransport.open(ZenohOptions(listen=[endpoint]), loop)
+    core = cores_for(scenarios.load("paper-first-order"), RUN)["f2"]
+    session = transport._res.session  # raw path: the same session, zenoh callbacks only
+    raw_pub = session.declare_publisher("bench/raw/pong")
+    raw_sub = session.declare_subscriber("bench/raw/ping", lambda s: raw_pub.put(s.payload.to_bytes()))
+    back = keys.data_key(RUN, "f2", "f1")
+    seq = 0
+
+    def on_message(key: str, payload: bytes) -> None:
+        nonlocal seq
+        msg = decode(payload)
+        check_envelope(msg, key=key, run=RUN, me="f2", neighbours=core.senders)
+        core.on_message(msg, msg.stamp)
+        transport.publish(back, encode(Message(RUN, "f2", "f1", seq, msg.stamp, msg.fields)))
+        seq += 1
+
+    transport.subscribe(keys.inbox_key(RUN, "f2"), on_message)
+    stop = asyncio.Event()
+    transport.subscribe("bench/stop", lambda k, p: stop.set())
+    try:
+        await stop.wait()
+    finally:
+        raw_sub.undeclare()
+        transport.close()
+
+
+async def ping(endpoint: str, samples: int, blocks: int) -> dict[str, list[int]]:
+    loop = asyncio.get_running_loop()
+    transport = ZenohTransport.open(ZenohOptions(connect=[endpoint]), loop)
+    session = transport._res.session
+    got = threading.Event()
+    raw_sub = session.declare_subscriber("bench/raw/pong", lambda s: got.set())
+    raw_pub = session.declare_publisher("bench/raw/ping")
+    answered: asyncio.Queue[int] = asyncio.Queue()
+    transport.subscribe(keys.inbox_key(RUN, "f1"),
+                        lambda k, p: answered.put_nowait(time.perf_counter_ns() + 0 * decode(p).seq))
+    fields = {"u0_hat": np.array([0.1]), "x0_hat": np.array([0.2])}
+    key = keys.data_key(RUN, "f1", "f2")
+    out: dict[str, list[int]] = {"raw": [], "framework": []}
+    try:
+        await asyncio.sleep(1.0)  # let the subscriptions propagate
+        seq = 0
+        for block in range(blocks + 1):  # block 0 is warm-up
+            raw, fw = [], []
+            for _ in range(samples // blocks):
+                got.clear()
+                t = time.perf_counter_ns()
+                raw_pub.put(b"x" * 60)
+                if not got.wait(2.0):  # blocking on purpose: the raw path has no event loop in it
+                    continue
+                raw.append(time.perf_counter_ns() - t)
+            for _ in range(samples // blocks):
+                t = time.perf_counter_ns()
+                transport.publish(key, encode(Message(RUN, "f1", "f2", seq, 0.0, fields)))
+                seq += 1
+                try:
+                    done = await asyncio.wait_for(answered.get(), 2.0)
+                except TimeoutError:
+                    continue
+                fw.append(done - t)
+            if block:
+                out["raw"] += raw
+                out["framework"] += fw
+        transport.publish("bench/stop", b"")
+        await asyncio.sleep(0.2)
+    finally:
+        raw_sub.undeclare()
+        transport.close()
+    return out
+
+
+def parse_args() -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--samples", type=int, default=2000)
+    p.add_argument("--blocks", type=int, default=4)
+    p.add_argument("--json")
+    p.add_argument("--role", default="ping", choices=("ping", "pong"))
+    p.add_argument("--endpoint")
+    return p.parse_args()
+
+
+if __name__ == "__main__":
+    main()
