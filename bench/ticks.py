@@ -62,7 +62,8 @@ def measure(scenario: scenarios.Scenario, out: Path, duration: float) -> dict[st
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=10.0)
-    p.add_argument("--capacity", default="10,20,30,40,60")
+    p.add_argument("--rates", default="100,1000", help="per-agent tick rates for the paper scenario")
+    p.add_argument("--capacity", default="10,20,30,40,60", help="follower counts to try at 50 Hz ('' to skip)")
     p.add_argument("--json")
     args = p.parse_args()
     results: dict[str, Any] = {"rates": [], "capacity": []}
@@ -70,12 +71,12 @@ def main() -> None:
         tmp = Path(tmp_name)
         print("| agents | rate (Hz) | achieved / nominal | missed | on time | worst agent on time |")
         print("|---|---|---|---|---|---|")
-        for rate in (100.0, 1000.0):
+        for rate in (float(v) for v in args.rates.split(",")):
             row = measure(_scenario(tmp, f"rate{int(rate)}", rate=rate), tmp / f"rate{int(rate)}", args.duration)
             results["rates"].append(row)
             _print(row)
         best = 0
-        for k in (int(v) for v in args.capacity.split(",")):
+        for k in (int(v) for v in args.capacity.split(",") if v):
             row = measure(_scenario(tmp, f"cap{k}", rate=50.0, followers=k), tmp / f"cap{k}", args.duration)
             results["capacity"].append(row)
             _print(row)

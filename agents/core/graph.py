@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse import csgraph
 
 __all__ = [
     "Graph",
@@ -98,18 +99,16 @@ class Graph:
         return self.laplacian().toarray() + l * np.diag(self.b)
 
     def unreachable(self) -> list[int]:
-        """Followers with no path from the leader (breadth-first search over the follower graph)."""
-        seen = np.zeros(self.n, dtype=bool)
-        frontier = list(np.flatnonzero(self.b > 0))
-        seen[frontier] = True
-        indptr, indices = self.A.indptr, self.A.indices
-        while frontier:
-            i = frontier.pop()
-            for j in indices[indptr[i] : indptr[i + 1]]:
-                if not seen[j]:
-                    seen[j] = True
-                    frontier.append(int(j))
-        return [int(i) for i in np.flatnonzero(~seen)]
+        """Followers with no path from the leader (breadth-first search from the followers with b_i > 0)."""
+        n = self.n
+        # one extra vertex n stands for the leader, linked to every follower with b_i > 0
+        linked = np.flatnonzero(self.b > 0)
+        extra = sp.csr_array((np.ones(linked.size), (np.full(linked.size, n), linked)), shape=(n + 1, n + 1))
+        full = sp.block_diag((self.A, sp.csr_array((1, 1)))).tocsr() + extra
+        seen = csgraph.breadth_first_order(full, n, directed=True, return_predecessors=False)
+        mask = np.ones(n, dtype=bool)
+        mask[seen[seen < n]] = False
+        return [int(i) for i in np.flatnonzero(mask)]
 
     def require_reachable(self) -> Graph:
         """Return ``self``, or raise :class:`UnreachableLeaderError` naming the unreachable followers."""

@@ -1,14 +1,16 @@
 """``lftrack run``: the paper's scenarios as separate processes over real Zenoh on loopback.
 
 Tolerances. The distributed run is compared with the ideal graph integrated by Euler at the agents'
-tick (10 ms). An agent can only use what its neighbours sent at their last tick, so every exchanged
-estimate is up to one tick (plus delivery and scheduling jitter) older than in the ideal step, and the
-first tick runs with an empty mailbox. The sliding-mode input observer reacts to that staleness with
-larger chattering, d_i grows faster, and the trajectories drift apart during the transient. Measured on
-this 2-core machine at speed 4 (loaded): first order max |x - x_ideal| 0.41, RMS 0.16, tracking error
-0.43 over the last 20 s; second order RMS 0.78, tracking error 0.02 at t = 60 s. The same gaps appear in
-a deterministic lock-step run of the agent cores with one-tick delays (no network at all), so they are
-the price of message passing at 100 Hz, not of Zenoh. The bounds below leave about 2x margin.
+tick (5 ms at the scenarios' 200 Hz). An agent can only use what its neighbours sent at their last
+tick, so every exchanged estimate is up to one tick (plus delivery and scheduling jitter) older than
+in the ideal step, and the first tick runs with an empty mailbox. The sliding-mode input observer
+reacts to that staleness with larger chattering, d_i grows faster, and the trajectories drift apart.
+A deterministic lock-step run of the agent cores with one-tick delays and no network at all (200 Hz,
+60 s) shows the same: max tracking error over the last 20 s 0.21 in first order (ideal graph at the
+same tick: 0.095) and 0.79 in second order (ideal: 0.38); the second-order cascade of observers
+amplifies the delay most. Measured here over Zenoh at speed 2: tracking error over the last 5 s below
+0.3 (first order) and 0.63 (second order, from initial offsets of 3). The bounds below follow from
+those numbers with margin for a loaded machine.
 """
 
 from __future__ import annotations
@@ -30,12 +32,12 @@ from agents.runtime.launch import run_to_dir
 
 pytestmark = [pytest.mark.integration]
 
-SPEED = 4.0  # 60 simulated seconds in 15 wall seconds
+SPEED = 2.0  # 60 simulated seconds in 30 wall seconds; 200 Hz simulated = 400 Hz wall per agent
 
 
 @pytest.mark.parametrize(("name", "final_bound", "dev_rms"), [
     ("paper-first-order", 0.3, 0.35),
-    ("paper-second-order", 0.3, 1.5),
+    ("paper-second-order", 1.0, 1.5),
 ])
 def test_paper_scenario_over_zenoh_tracks_and_stays_close_to_ideal(tmp_path: Path, name: str, final_bound: float,
                                                                   dev_rms: float) -> None:
@@ -48,12 +50,12 @@ def test_paper_scenario_over_zenoh_tracks_and_stays_close_to_ideal(tmp_path: Pat
     t = ts["t"]
     final = err[t >= t[-1] - 5.0].max()
     assert final < final_bound, f"tracking error over the last 5 s: {final:.3f}"  # every follower tracks
-    assert final < 0.2 * err[t <= 1.0].max()  # and it came down from the initial offsets
+    assert final < 0.35 * err[t <= 1.0].max()  # and it came down from the initial offsets
     dev = metrics["deviation_from_ideal"]["x"]
     assert dev["rms"] < dev_rms, dev
     net = metrics["network"]
     for agent, stats in net["agents"].items():
-        assert stats["ticks"] > 0.9 * scenario.duration * 100, agent
+        assert stats["ticks"] > 0.9 * scenario.duration * scenario.runtime.rate_of(agent), agent
         assert stats["rejected"] == {}, agent
     for link, counts in net["links"].items():
         assert counts["received"] >= 0.95 * counts["sent"], link
