@@ -8,7 +8,10 @@ Two processes on loopback, explicit endpoints, no multicast. Both paths are meas
   delivered to the neighbour's asyncio loop, decoded, checked (``check_envelope``) and stored in a
   ``FollowerCore`` mailbox, which then answers the same way; the ping side decodes the answer.
 
-Blocks of raw and framework samples alternate so machine noise hits both alike.
+- codec_in_callback: the framework's decode / check / encode done in the zenoh callback thread, without
+  the hop to the asyncio loop (not how agents run: it only splits the framework's cost in two).
+
+Blocks of the three paths alternate so machine noise hits them alike.
 
     python bench/latency.py [--samples 2000] [--blocks 4] [--json OUT]
 """
@@ -23,15 +26,14 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import scenarios
 from agents.runtime.agent import cores_for
 from transport import keys
-from transport.wire import Message, check_envelope, decode, encode
+from transport.wire import check_envelope, decode, encode, trusted_message
 from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
 RUN = "bench"
@@ -49,12 +51,13 @@ def main() -> None:
     finally:
         pong_proc.terminate()
         pong_proc.wait(10)
-    raw, fw = np.array(result["raw"]), np.array(result["framework"])
-    table = {name: {"p50_us": float(np.percentile(a, 50)) / 2e3, "p99_us": float(np.percentile(a, 99)) / 2e3,
-                    "samples": int(a.size)} for name, a in (("raw_zenoh", raw), ("framework", fw))}
+    paths = {"raw_zenoh": "raw", "codec_in_callback": "hopless", "framework": "framework"}
+    table: dict[str, Any] = {
+        name: {"p50_us": float(np.percentile(result[k], 50)) / 2e3, "p99_us": float(np.percentile(result[k], 99)) / 2e3,
+               "samples": len(result[k])} for name, k in paths.items()}
     table["ratio_p50"] = table["framework"]["p50_us"] / table["raw_zenoh"]["p50_us"]
     print("| path | one-way p50 (µs) | one-way p99 (µs) | samples |\n|---|---|---|---|")
-    for name in ("raw_zenoh", "framework"):
+    for name in paths:
         row = table[name]
         print(f"| {name} | {row['p50_us']:.1f} | {row['p99_us']:.1f} | {row['samples']} |")
     print(f"framework / raw median: {table['ratio_p50']:.2f} (target <= 1.5)")
@@ -71,13 +74,21 @@ async def pong(endpoint: str) -> None:
     raw_sub = session.declare_subscriber("bench/raw/ping", lambda s: raw_pub.put(s.payload.to_bytes()))
     back = keys.data_key(RUN, "f2", "f1")
     seq = 0
+    hopless_pub = session.declare_publisher("bench/hopless/pong")
+
+    def hopless(sample: object) -> None:  # the framework's work without the hop to the asyncio loop
+        msg = decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        check_envelope(msg, key=keys.data_key(RUN, "f1", "f2"), run=RUN, me="f2", neighbours=core.senders)
+        hopless_pub.put(encode(trusted_message(RUN, "f2", "f1", msg.seq, msg.stamp, msg.fields)))
+
+    hopless_sub = session.declare_subscriber("bench/hopless/ping", hopless)
 
     def on_message(key: str, payload: bytes) -> None:
         nonlocal seq
         msg = decode(payload)
         check_envelope(msg, key=key, run=RUN, me="f2", neighbours=core.senders)
         core.on_message(msg, msg.stamp)
-        transport.publish(back, encode(Message(RUN, "f2", "f1", seq, msg.stamp, msg.fields)))
+        transport.publish(back, encode(trusted_message(RUN, "f2", "f1", seq, msg.stamp, msg.fields)))
         seq += 1
 
     transport.subscribe(keys.inbox_key(RUN, "f2"), on_message)
@@ -87,6 +98,7 @@ async def pong(endpoint: str) -> None:
         await stop.wait()
     finally:
         raw_sub.undeclare()
+        hopless_sub.undeclare()
         transport.close()
 
 
@@ -97,17 +109,33 @@ async def ping(endpoint: str, samples: int, blocks: int) -> dict[str, list[int]]
     got = threading.Event()
     raw_sub = session.declare_subscriber("bench/raw/pong", lambda s: got.set())
     raw_pub = session.declare_publisher("bench/raw/ping")
-    answered: asyncio.Queue[int] = asyncio.Queue()
-    transport.subscribe(keys.inbox_key(RUN, "f1"),
-                        lambda k, p: answered.put_nowait(time.perf_counter_ns() + 0 * decode(p).seq))
+    hop_got = threading.Event()
+
+    def hopless_answer(sample: object) -> None:
+        decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        hop_got.set()
+
+    hopless_sub = session.declare_subscriber("bench/hopless/pong", hopless_answer)
+    hopless_pub = session.declare_publisher("bench/hopless/ping")
+    core = cores_for(scenarios.load("paper-first-order"), RUN)["f1"]
+    waiting: list[asyncio.Future[int]] = []
+
+    def on_answer(key: str, payload: bytes) -> None:  # the same receive path as an agent's inbox
+        msg = decode(payload)
+        check_envelope(msg, key=key, run=RUN, me="f1", neighbours=core.senders)
+        core.on_message(msg, msg.stamp)
+        if waiting and not waiting[-1].done():
+            waiting[-1].set_result(time.perf_counter_ns())
+
+    transport.subscribe(keys.inbox_key(RUN, "f1"), on_answer)
     fields = {"u0_hat": np.array([0.1]), "x0_hat": np.array([0.2])}
     key = keys.data_key(RUN, "f1", "f2")
-    out: dict[str, list[int]] = {"raw": [], "framework": []}
+    out: dict[str, list[int]] = {"raw": [], "framework": [], "hopless": []}
     try:
         await asyncio.sleep(1.0)  # let the subscriptions propagate
         seq = 0
         for block in range(blocks + 1):  # block 0 is warm-up
-            raw, fw = [], []
+            raw, fw, hl = [], [], []
             for _ in range(samples // blocks):
                 got.clear()
                 t = time.perf_counter_ns()
@@ -116,21 +144,32 @@ async def ping(endpoint: str, samples: int, blocks: int) -> dict[str, list[int]]
                     continue
                 raw.append(time.perf_counter_ns() - t)
             for _ in range(samples // blocks):
+                hop_got.clear()
                 t = time.perf_counter_ns()
-                transport.publish(key, encode(Message(RUN, "f1", "f2", seq, 0.0, fields)))
-                seq += 1
-                try:
-                    done = await asyncio.wait_for(answered.get(), 2.0)
-                except TimeoutError:
+                hopless_pub.put(encode(trusted_message(RUN, "f1", "f2", seq, 0.0, fields)))
+                if not hop_got.wait(2.0):
                     continue
-                fw.append(done - t)
+                hl.append(time.perf_counter_ns() - t)
+            for _ in range(samples // blocks):
+                fut = loop.create_future()
+                waiting[:] = [fut]
+                timer = loop.call_later(2.0, lambda fut=fut: fut.done() or fut.set_result(0))
+                t = time.perf_counter_ns()
+                transport.publish(key, encode(trusted_message(RUN, "f1", "f2", seq, float(seq), fields)))
+                seq += 1
+                done = await fut
+                timer.cancel()
+                if done:
+                    fw.append(done - t)
             if block:
                 out["raw"] += raw
                 out["framework"] += fw
+                out["hopless"] += hl
         transport.publish("bench/stop", b"")
         await asyncio.sleep(0.2)
     finally:
         raw_sub.undeclare()
+        hopless_sub.undeclare()
         transport.close()
     return out
 
