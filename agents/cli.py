@@ -82,6 +82,94 @@ def cmd_agent(args: argparse.Namespace) -> int:
         return 2
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import scenarios
+    from agents.rundir import default_out_dir
+    from agents.sweep import sweep
+
+    scenario = scenarios.load(args.scenario)
+    out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
+    table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
+    grid = table.grid("tail_error")
+    print("steady tracking error max|x_i - x0| over the last 20 s (rows: delay s, columns: loss)")
+    print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
+    for d, row in zip(table.delays, grid, strict=True):
+        print(f"{d:>12g} " + "".join(f"{v:>9.3f}" for v in row))
+    print(f"ideal graph, same tick: {table.ideal.get('tail_error', float('nan')):.3f}")
+    print(f"sweep directory: {out}")
+    return 0
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers >= 0, got {text!r}")
+    return values
+
+
+def cmd_compose(args: argparse.Namespace) -> int:
+    from agents.compose import compose_file
+
+    out = Path(args.out) if args.out else None
+    text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out)
+    if out is None:
+        sys.stdout.write(text)
+    else:
+        out.write_text(text)
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    import logging
+
+    import scenarios
+    from agents.analysis.report import summary_table
+    from agents.rundir import default_out_dir
+    from agents.runtime.collect import CollectOptions, collect_to_dir
+    from transport.zenoh_link import ZenohOptions
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    scenario = scenarios.load(args.scenario)
+    out = Path(args.out) if args.out else default_out_dir(scenario.name, "collect")
+    zopts = ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
+                         cfg=args.cfg)
+    opts = CollectOptions(run=args.run, telemetry=Path(args.telemetry), out=out, speed=args.speed,
+                          duration=args.duration, presence_timeout=args.presence_timeout,
+                          require_tracking=args.require_tracking)
+    try:
+        metrics, ok = collect_to_dir(scenario, opts, zopts)
+    except PermissionError as exc:
+        print(f"lftrack collect: {exc} (in a compose stack: set LFTRACK_UID/LFTRACK_GID to the owner of "
+              "LFTRACK_RUN_DIR)", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"lftrack collect: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"lftrack collect: {exc}; run directory: {out}", file=sys.stderr)
+        return 1
+    print(summary_table(metrics))
+    errors = metrics["tracking_per_follower"]
+    print("tail |x_i - x0| per follower: " + ", ".join(f"{f} {'n/a' if e is None else f'{e:.3g}'}"
+                                                         for f, e in errors.items()))
+    for agent, gaps in metrics["launcher"]["outages"].items():
+        for gap in gaps:
+            print(f"{agent} was gone from t = {gap['lost']:.2f} s for {gap['gap_s']:.2f} s")
+    print(f"run directory: {out}")
+    if not ok:
+        print(f"lftrack collect: a follower did not track within {args.require_tracking:g}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _bound(text: str) -> float | None:
+    return None if text.lower() == "none" else _positive(text)
+
+
 def _positive(text: str) -> float:
     try:
         value = float(text)
@@ -132,6 +220,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
     p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
     p.set_defaults(handler=cmd_agent)
+
+    p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
+    p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
+    p.add_argument("--delay", type=_floats, default=[0, 0.01, 0.05, 0.1, 0.2], help="constant delays, s (comma list)")
+    p.add_argument("--loss", type=_floats, default=[0, 0.1, 0.3, 0.5], help="Bernoulli loss probabilities (comma list)")
+    p.add_argument("--seeds", type=int, default=1, help="runs per cell with different seeds")
+    p.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", help="sweep directory (default: runs/<scenario>-sweep-<time>)")
+    p.set_defaults(handler=cmd_sweep)
+
+    p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")
+    p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
+    p.add_argument("--run", default="compose", help="run id of the stack")
+    p.add_argument("--speed", type=_positive, help="default simulated seconds per wall second (LFTRACK_SPEED)")
+    p.add_argument("--image", default="lftrack:latest", help="default image of the services (LFTRACK_IMAGE)")
+    p.add_argument("--out", help="write the file here instead of printing it")
+    p.set_defaults(handler=cmd_compose)
+
+    p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
+    p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
+    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
+    p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/leader:7447 (repeatable)")
+    p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on (repeatable)")
+    p.add_argument("-c", "--config", help="zenoh configuration file")
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="zenoh config entry, VALUE in JSON5 (repeatable)")
+    p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
+    p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")
+    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second (default: the scenario's)")
+    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--presence-timeout", type=_positive, default=60.0,
+                   help="seconds to wait for every agent's liveliness token")
+    p.add_argument("--require-tracking", type=_bound, default=None, metavar="BOUND",
+                   help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
+                        "(default none)")
+    p.set_defaults(handler=cmd_collect)
     return parser
 
 

@@ -78,10 +78,12 @@ class VirtualAgent:
 
     def __init__(self, core: FollowerCore | LeaderCore, *, run: str, rate: float, jitter: float, duration: float,
                  offset: float, rng: np.random.Generator, sched: VirtualScheduler, bus: MemoryBus,
-                 model: FaultModel, injector: FaultInjector) -> None:
+                 model: FaultModel, injector: FaultInjector,
+                 report: Callable[[dict[str, Any]], None] | None = None) -> None:
         self.id, self.core, self.run, self.rate = core.id, core, run, rate
         self.jitter, self.duration, self.offset, self.rng = jitter, duration, offset, rng
         self.sched, self.bus, self.model, self.injector = sched, bus, model, injector
+        self.report = report or (lambda event: None)  # run-wide fault events (crash, restart)
         self.follower = isinstance(core, FollowerCore)
         self.senders = core.senders if isinstance(core, FollowerCore) else frozenset()
         self.records: list[dict[str, Any]] = []
@@ -130,6 +132,7 @@ class VirtualAgent:
         if not self.up:
             return
         self.event("crash", restart=crash.restart, resume=crash.resume)
+        self.report({"t": self.sched.now(), "agent": self.id, "kind": "crash"})
         self._stop()
         if crash.restart is not None:
             self.sched.call_at(crash.restart, partial(self.restart, crash))
@@ -150,6 +153,7 @@ class VirtualAgent:
         self._lost.clear()
         self._connect()
         self.event("restart", resume=crash.resume)
+        self.report({"t": self.sched.now(), "agent": self.id, "kind": "restart", "resume": crash.resume})
         self._schedule(max(self.k, math.ceil(self.sched.now() * self.rate - 1e-9)))
 
     # -- ticks and messages -------------------------------------------------------------------------

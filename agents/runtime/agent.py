@@ -83,9 +83,14 @@ class FollowerCore:
         self.last: dict[str, np.ndarray] = {}  # observations and u of the last tick (telemetry)
 
     def on_message(self, msg: Message, now: float) -> bool:
-        """Keep ``msg`` if it is newer than what the mailbox holds from its sender. Returns whether kept."""
+        """Keep ``msg`` if it is newer than what the mailbox holds from its sender. Returns whether kept.
+
+        Newer means a later sender time stamp (sequence number breaks ties): reordered and duplicated
+        copies are dropped, while a sender that restarted (sequence numbers from 0 again, on the run's
+        shared clock) is heard at once.
+        """
         old = self.mailbox.get(msg.src)
-        if old is not None and msg.seq <= old.seq:
+        if old is not None and (msg.stamp, msg.seq) <= (old.stamp, old.seq):
             self.stale += 1
             return False
         if old is not None and msg.src in self._unused:

@@ -132,7 +132,7 @@ async def run_agent(core: FollowerCore | LeaderCore, transport: Transport, plan:
     rng = np.random.default_rng(plan.seed)
     period = plan.period_wall
     t = 0.0
-    k = 0
+    k = max(0, math.ceil((clock.wall() - plan.t0) / period))  # a (re)start joins at the current slot
     try:
         while not stop.is_set():
             target = plan.t0 + k * period + (rng.uniform(-0.5, 0.5) * plan.jitter * period if plan.jitter else 0.0)

@@ -3,7 +3,8 @@
 The agent opens its session, subscribes to its inbox and to the run's control key, declares its
 liveliness token, then waits for a coordinator's start message (``t0``, the shared start time) unless
 ``t0`` is given. It stops at the end of the run, on SIGINT/SIGTERM, or when the coordinator that
-started it disappears; its session is always closed.
+started it has been gone for :data:`ORPHAN_GRACE_S` (a partition shorter than that is ridden out); its
+session is always closed.
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ from transport import keys
 __all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
 
 _log = logging.getLogger("lftrack.agent")
+
+
+ORPHAN_GRACE_S = 30.0  # wall seconds an agent keeps running after its coordinator disappeared
 
 
 class StartTimeout(RuntimeError):
@@ -84,12 +88,18 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             if start is not None and not started.done():
                 started.set_result(start)
 
+        orphaned: list[asyncio.TimerHandle] = []
+
         def on_coordinator(key: str, alive: bool) -> None:
+            # A partition also hides the coordinator: ride it out, and only stop if it stays gone.
             nonlocal coordinator_seen
             coordinator_seen = coordinator_seen or alive
+            while orphaned:
+                orphaned.pop().cancel()
             if not alive and coordinator_seen and started.done():
-                _log.warning("%s: the coordinator is gone; stopping", opts.agent_id)
-                stop.set()
+                _log.warning("%s: the coordinator is gone; stopping in %g s unless it comes back",
+                             opts.agent_id, ORPHAN_GRACE_S)
+                orphaned.append(loop.call_later(ORPHAN_GRACE_S, stop.set))
 
         transport.subscribe(control_key(opts.run), on_start)
         transport.watch_tokens(coordinator_key(opts.run), on_coordinator)

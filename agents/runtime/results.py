@@ -31,6 +31,17 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
             "samples": int(arr.size)}
 
 
+def _summed_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
+    total: dict[str, Any] = {"sent": {}, "received": {}, "rejected": {}, "missed": 0, "stale": 0, "overwritten": 0}
+    for rec in (r for r in records if r.get("k") == "stats"):
+        for name in ("sent", "received", "rejected"):
+            for key, n in rec.get(name, {}).items():
+                total[name][key] = total[name].get(key, 0) + n
+        for name in ("missed", "stale", "overwritten"):
+            total[name] += rec.get(name, 0)
+    return total
+
+
 def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mapping[str, float],
                        speed: float) -> dict[str, Any]:
     """Messages per link, rejections by reason, message age at use, tick period achieved and missed ticks."""
@@ -39,7 +50,7 @@ def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mappi
     ages: list[float] = []
     for agent, recs in records.items():
         ticks = [r for r in recs if r.get("k") == "tick"]
-        stats = next((r for r in reversed(recs) if r.get("k") == "stats"), {})
+        stats = _summed_stats(recs)  # one stats record per run of the agent (restarts append)
         t = np.array([r["t"] for r in ticks])
         period = np.diff(t) / speed if t.size > 1 else np.array([])
         nominal = 1.0 / rates[agent] / speed

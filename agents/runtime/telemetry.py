@@ -34,6 +34,7 @@ class TelemetryWriter:
     def __init__(self, path: Path, *, flush_every: float = 0.5, wall: Callable[[], float] = time.monotonic) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        _drop_partial_tail(self.path)  # a restarted agent appends after its crashed run's last full record
         self._file: BinaryIO | None = open(self.path, "ab")  # noqa: SIM115 (owned until close)
         self._pack = msgpack.Packer(use_bin_type=True).pack
         self._wall, self._every = wall, flush_every
@@ -65,6 +66,28 @@ class TelemetryWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _complete_length(data: bytes) -> int:
+    """Bytes of ``data`` that hold complete records."""
+    unpacker = msgpack.Unpacker(raw=False, strict_map_key=False)
+    unpacker.feed(data)
+    end = 0
+    try:
+        for _ in unpacker:
+            end = unpacker.tell()
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError):
+        pass
+    return end
+
+
+def _drop_partial_tail(path: Path) -> None:
+    if path.exists() and path.stat().st_size:
+        data = path.read_bytes()
+        end = _complete_length(data)
+        if end < len(data):
+            with open(path, "r+b") as f:
+                f.truncate(end)
 
 
 def read_records(path: Path) -> list[dict[str, Any]]:

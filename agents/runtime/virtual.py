@@ -24,18 +24,20 @@ from typing import Any
 
 import numpy as np
 
+from agents.analysis.metrics import compute_metrics, deviation_from_ideal
 from agents.progress import Progress
 from agents.rundir import RunDir, scenario_record
 from agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
 from agents.runtime.agent import cores_for
-from agents.runtime.results import write_distributed_run
-from agents.runtime.telemetry import TelemetryWriter
+from agents.runtime.results import ideal_tick, network_statistics, write_distributed_run
+from agents.runtime.telemetry import TelemetryWriter, merge
+from agents.simulate import ideal_run, run_meta
 from scenarios import Scenario
 from transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition
 from transport.memory import MemoryBus
 
 __all__ = ["VirtualRun", "VirtualScheduler", "fault_model_of", "run_virtual", "run_virtual_to_dir",
-           "simulate_virtual"]
+           "simulate_virtual", "summarize"]
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class VirtualRun:
     """What a virtual run produced."""
 
     records: dict[str, list[dict[str, Any]]]  # per agent: tick / event / stats records
-    fault_events: list[dict[str, Any]]  # every injected fault: {"t", "link", "kind", ...}
+    fault_events: list[dict[str, Any]]  # every injected fault: {"t", "link" | "agent" | "window", "kind", ...}
     fault_statistics: FaultStatistics
     link_statistics: dict[str, dict[str, int]]
     model: FaultModel
@@ -65,7 +67,10 @@ def _fault_seed(seed: int, model: FaultModel) -> int:
     return int(np.random.SeedSequence([seed, model.seed]).generate_state(1, np.uint64)[0] >> 1)
 
 
-def _partition_events(agents: dict[str, VirtualAgent], part: Partition, what: str) -> None:
+def _partition_events(agents: dict[str, VirtualAgent], part: Partition, what: str,
+                      events: list[dict[str, Any]]) -> None:
+    events.append({"t": part.start if what == "partition_start" else part.end, "kind": what,
+                   "window": [part.start, part.end]})
     for a, agent in agents.items():
         cut = sorted({b for b in agents if b != a and (part.cuts(a, b) or part.cuts(b, a))})
         if cut and agent.up:
@@ -86,15 +91,15 @@ def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int =
     agents = {
         a: VirtualAgent(core, run=run_id, rate=rt.rate_of(a), jitter=rt.jitter, duration=duration,
                         offset=model.clock_offset(a), rng=np.random.default_rng(np.random.SeedSequence([seed, 0, i])),
-                        sched=sched, bus=bus, model=model, injector=injector)
+                        sched=sched, bus=bus, model=model, injector=injector, report=events.append)
         for i, (a, core) in enumerate(cores_for(scenario, run_id).items())}
     for agent in agents.values():
         agent.start()
     for crash in model.crashes:
         sched.call_at(crash.at, partial(agents[crash.agent].crash, crash))
     for part in model.partitions:
-        sched.call_at(part.start, partial(_partition_events, agents, part, "partition_start"))
-        sched.call_at(part.end, partial(_partition_events, agents, part, "partition_end"))
+        sched.call_at(part.start, partial(_partition_events, agents, part, "partition_start", events))
+        sched.call_at(part.end, partial(_partition_events, agents, part, "partition_end", events))
     with np.errstate(all="ignore"), Progress(duration, f"virtual {scenario.name}", enabled=None if progress
                                                  else False) as bar:
         t = 0.0
@@ -140,3 +145,27 @@ def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, An
                  "faults": {"statistics": faults["statistics"], "links": result.link_statistics}}
         return write_distributed_run(rundir, scenario, result.records, kind="virtual", duration=result.duration,
                                      extra=extra)
+
+
+def summarize(scenario: Scenario, records: dict[str, list[dict[str, Any]]], *, duration: float,
+              ideal: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The time series and the metrics a run directory would hold, without writing files (tests, sweeps).
+
+    Same merge, ideal run of the same tick and metrics as :func:`write_distributed_run`; ``metrics["ideal"]``
+    also holds the ideal run's own ``tracking_tail_max`` and ``d_growth_last_tail``. Pass ``ideal`` (the
+    ideal time series) to reuse one across runs.
+    """
+    grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
+    ts = merge(records, scenario.graph.ids, grid)
+    dt = ideal_tick(scenario)
+    if ideal is None:
+        ideal, _ = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
+    meta = run_meta(scenario, dt=dt, method=f"agents @ {1 / dt:g} Hz", duration=duration, kind="virtual")
+    metrics = compute_metrics(ts, meta)
+    metrics["deviation_from_ideal"] = deviation_from_ideal(ts, ideal)
+    rates = {a: scenario.runtime.rate_of(a) for a in records}
+    metrics["network"] = network_statistics(records, rates, scenario.runtime.speed)
+    ideal_metrics = compute_metrics(ideal, meta)
+    metrics["ideal"] = {"dt": dt, "method": "euler", "tracking_tail_max": ideal_metrics["tracking"]["tail_max"],
+                        "d_growth_last_tail": ideal_metrics.get("d", {}).get("growth_last_tail")}
+    return ts, metrics

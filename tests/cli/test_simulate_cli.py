@@ -28,7 +28,7 @@ def test_simulate_writes_the_run_directory(tmp_path: Path) -> None:
     assert len(metrics["d"]["final"]) == 5
     assert json.loads((out / "status.json").read_text())["state"] == "complete"
     with np.load(out / "timeseries.npz") as npz:
-        assert list(npz.files)[0] == "t" and npz["t"][-1] == 8.0
+        assert next(iter(npz.files)) == "t" and npz["t"][-1] == 8.0
         assert npz["x"].shape == (len(npz["t"]), 5, 1)
 
 

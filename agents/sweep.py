@@ -1,0 +1,225 @@
+"""``lftrack sweep``: where does a design break? The delay × loss grid in virtual time, in parallel.
+
+Every cell replaces the scenario's network by one constant delay (s) and one Bernoulli loss probability
+on every link, and runs ``seeds`` virtual runs (seeds ``0 .. seeds-1``) in worker processes (spawn). Per run:
+
+- ``tail_error``: steady tracking error, max over followers and the last ``tail`` s of ``|x_i - x0|``;
+- ``d_growth``: growth of ``max_i d_i`` over the same window (the discrete-time drift of the adaptive gain);
+- ``diverged``: a non-finite state, estimate or message anywhere (the run is marked, not crashed).
+
+Cells average over seeds; ``ratio_to_ideal`` divides by the same quantity of the ideal graph run with Euler
+at the agents' tick. Writes ``sweep.csv`` (one row per run), ``sweep.json`` (grid, cells, runs, ideal) and
+the heat maps ``heatmap_tail_error.png``, ``heatmap_ratio_to_ideal.png``, ``heatmap_d_growth.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.analysis.metrics import compute_metrics
+from agents.progress import Progress
+from agents.runtime.results import ideal_tick
+from agents.runtime.telemetry import merge
+from agents.runtime.virtual import simulate_virtual
+from agents.simulate import ideal_run
+from scenarios import Scenario
+from transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
+
+__all__ = ["HEATMAPS", "SweepTable", "run_cell", "sweep"]
+
+TAIL = 20.0
+HEATMAPS = {"tail_error": "steady tracking error max|x_i - x0| (last 20 s)",
+            "ratio_to_ideal": "tail error / ideal graph (same tick)",
+            "d_growth": "growth of max d_i (last 20 s)"}
+_RUN_COLUMNS = ("delay", "loss", "seed", "tail_error", "d_growth", "diverged", "loss_measured", "status")
+
+
+@dataclass(frozen=True)
+class SweepTable:
+    """The result of :func:`sweep`: per-run rows, per-cell means, the ideal reference and the files."""
+
+    delays: list[float]
+    losses: list[float]
+    runs: list[dict[str, Any]]
+    cells: list[dict[str, Any]]
+    ideal: dict[str, Any]
+    out: Path
+
+    def grid(self, metric: str) -> np.ndarray:
+        """``metric`` per cell as an array ``(len(delays), len(losses))`` (NaN where a cell diverged)."""
+        out = np.full((len(self.delays), len(self.losses)), np.nan)
+        for cell in self.cells:
+            value = cell[metric]
+            out[self.delays.index(cell["delay"]), self.losses.index(cell["loss"])] = np.nan if value is None else value
+        return out
+
+
+def _fault_model(delay: float, loss: float) -> FaultModel:
+    return FaultModel(default=LinkFaults(delay=Constant(delay), loss=Bernoulli(loss)))
+
+
+def run_cell(scenario: Scenario, delay: float, loss: float, seed: int, duration: float) -> dict[str, Any]:
+    """One virtual run of the grid (in a worker process); never raises for a diverging run."""
+    row: dict[str, Any] = {"delay": delay, "loss": loss, "seed": seed, "tail_error": None, "d_growth": None,
+                           "diverged": False, "loss_measured": None, "status": "ok"}
+    try:
+        result = simulate_virtual(scenario, seed=seed, duration=duration, faults=_fault_model(delay, loss),
+                                  progress=False)
+    except Exception as exc:  # a worker reports, the sweep goes on
+        return {**row, "diverged": True, "status": f"error: {type(exc).__name__}: {exc}"}
+    stats = result.fault_statistics
+    row["loss_measured"] = stats.lost / stats.offered if stats.offered else None
+    grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
+    ts = merge(result.records, scenario.graph.ids, grid)
+    with np.errstate(all="ignore"):
+        metrics = compute_metrics(ts, {"followers": scenario.graph.ids}, tail=TAIL)
+        tail = ts["t"] >= ts["t"][-1] - TAIL
+        finite = bool(np.all(np.isfinite(ts["x"][tail])) and np.all(np.isfinite(ts["x0"][tail])))
+    events = {r.get("what") for recs in result.records.values() for r in recs if r.get("k") == "event"}
+    non_finite = sum(r.get("rejected", {}).get("non_finite", 0) for recs in result.records.values()
+                     for r in recs if r.get("k") == "stats")
+    tail_error = metrics["tracking"]["tail_max"]
+    if not (finite and math.isfinite(tail_error)) or "diverged" in events or non_finite:  # |x_i - x0| may overflow
+        row.update(diverged=True, status="diverged (non-finite values)")
+        return row
+    row["tail_error"] = tail_error
+    if "d" in metrics:
+        row["d_growth"] = max(metrics["d"]["growth_last_tail"])
+    return row
+
+
+def _mean(values: list[Any]) -> float | None:
+    good = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(good)) if good and len(good) == len(values) else None
+
+
+def _cells(runs: list[dict[str, Any]], delays: list[float], losses: list[float],
+           ideal: dict[str, Any]) -> list[dict[str, Any]]:
+    cells = []
+    for d in delays:
+        for p in losses:
+            mine = [r for r in runs if r["delay"] == d and r["loss"] == p]
+            tail = _mean([r["tail_error"] for r in mine])
+            ratio = None if tail is None or not ideal["tail_error"] else tail / ideal["tail_error"]
+            d_growth = _mean([r["d_growth"] for r in mine])
+            cells.append({"delay": d, "loss": p, "seeds": len(mine), "tail_error": tail, "ratio_to_ideal": ratio,
+                          "d_growth": d_growth,
+                          "diverged": sum(bool(r["diverged"]) for r in mine),
+                          "loss_measured": _mean([r["loss_measured"] for r in mine])})
+    return cells
+
+
+def _ideal(scenario: Scenario, duration: float) -> dict[str, Any]:
+    dt = ideal_tick(scenario)
+    with np.errstate(all="ignore"):  # the ideal graph may diverge too (an unstable gain): then it says so
+        ts, meta = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
+        m = compute_metrics(ts, meta, tail=TAIL)
+    tail, growth = m["tracking"]["tail_max"], max(m["d"]["growth_last_tail"]) if "d" in m else None
+    finite = bool(np.all(np.isfinite(ts["x"])))
+    return {"dt": dt, "tail_error": tail if finite else None, "d_growth": growth if finite else None,
+            "diverged": not finite}
+
+
+def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds: int = 1, jobs: int = 1,
+          out: Path, duration: float | None = None) -> SweepTable:
+    """Run the ``delays × losses`` grid (``seeds`` runs per cell, ``jobs`` processes); write the files to ``out``."""
+    if seeds < 1 or jobs < 1:
+        raise ValueError(f"seeds and jobs must be >= 1, got seeds={seeds}, jobs={jobs}")
+    if not delays or not losses:
+        raise ValueError("give at least one delay and one loss probability")
+    _fault_model(max(delays), max(losses))  # refuses a bad grid before any work is done
+    delays, losses = [float(d) for d in delays], [float(p) for p in losses]
+    duration = float(duration or scenario.duration)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ideal = _ideal(scenario, duration)
+    tasks = [(d, p, s) for d in delays for p in losses for s in range(seeds)]
+    runs: list[dict[str, Any]] = []
+    with Progress(len(tasks), f"sweep {scenario.name}") as bar:
+        if jobs == 1:
+            for d, p, s in tasks:
+                runs.append(run_cell(scenario, d, p, s, duration))
+                bar.update(len(runs))
+        else:
+            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = [pool.submit(run_cell, scenario, d, p, s, duration) for d, p, s in tasks]
+                for future in as_completed(futures):
+                    runs.append(future.result())
+                    bar.update(len(runs))
+    runs.sort(key=lambda r: (delays.index(r["delay"]), losses.index(r["loss"]), r["seed"]))
+    table = SweepTable(delays, losses, runs, _cells(runs, delays, losses, ideal), ideal, out)
+    _write(table, scenario, duration, seeds)
+    return table
+
+
+def _finite(value: Any) -> Any:
+    """JSON-ready: non-finite floats become ``null`` (the runs that produced them are marked diverged)."""
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _write(table: SweepTable, scenario: Scenario, duration: float, seeds: int) -> None:
+    with open(table.out / "sweep.csv", "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=_RUN_COLUMNS)
+        writer.writeheader()
+        writer.writerows(table.runs)
+    summary = {"scenario": scenario.name, "duration": duration, "seeds": seeds, "tail_window": TAIL,
+               "rate_hz": {a: scenario.runtime.rate_of(a) for a in scenario.agent_ids}, "delays": table.delays,
+               "losses": table.losses, "ideal": table.ideal, "cells": table.cells, "runs": table.runs}
+    (table.out / "sweep.json").write_text(json.dumps(_finite(summary), indent=2, allow_nan=False, default=str) + "\n")
+    for metric, title in HEATMAPS.items():
+        heatmap(table.grid(metric), table.delays, table.losses, table.out / f"heatmap_{metric}.png",
+                title=f"{scenario.name}: {title}",
+                diverged=[[c["diverged"] > 0 for c in table.cells if c["delay"] == d] for d in table.delays])
+
+
+def heatmap(values: np.ndarray, delays: list[float], losses: list[float], path: Path, *, title: str,
+            diverged: list[list[bool]]) -> Path:
+    """One annotated heat map: rows are delays, columns loss probabilities; diverged cells hatched grey."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(1.2 * len(losses) + 2.5, 0.8 * len(delays) + 1.8))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    masked = np.ma.masked_invalid(values)
+    ax.set_facecolor("0.8")
+    image = ax.imshow(masked, cmap="viridis", aspect="auto", origin="lower")
+    fig.colorbar(image, ax=ax)
+    low, high = (float(masked.min()), float(masked.max())) if masked.count() else (0.0, 0.0)
+    for i, j in np.ndindex(*values.shape):
+        if diverged[i][j]:
+            ax.add_patch(_hatch(i, j))
+            ax.text(j, i, "diverged", ha="center", va="center", fontsize=8, color="black")
+        elif np.isfinite(values[i, j]):
+            dark = high > low and (values[i, j] - low) / (high - low) < 0.5  # viridis is dark at the bottom
+            ax.text(j, i, f"{values[i, j]:.3g}", ha="center", va="center", fontsize=8,
+                    color="white" if dark else "black")
+    ax.set_xticks(range(len(losses)), [f"{p:g}" for p in losses])
+    ax.set_yticks(range(len(delays)), [f"{d:g}" for d in delays])
+    ax.set_xlabel("loss probability (Bernoulli, every link)")
+    ax.set_ylabel("delay, s (constant, every link)")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def _hatch(i: int, j: int) -> Any:
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((j - 0.5, i - 0.5), 1, 1, facecolor="0.8", hatch="//", edgecolor="0.4")
