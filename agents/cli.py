@@ -22,6 +22,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lftrack: interrupted", file=sys.stderr)
         return 130
+    except RuntimeError as exc:  # a run that could not complete: the run directory says so too
+        print(f"lftrack: {exc}", file=sys.stderr)
+        return 1
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

@@ -132,6 +132,7 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         graph.require_reachable()
     except graphs.UnreachableLeaderError as exc:
         raise ScenarioError(source, "graph", str(exc)) from None
+    _check_network(top.raw("network", {}), ["leader", *graph.ids], source)
     return Scenario(
         name=top.string("name", Path(source).stem),
         source=source,
@@ -149,6 +150,13 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         assumed=dict(top.raw("assumed", {})),
         raw=data,
     )
+
+
+def _check_network(spec: Any, agents: list[str], source: str) -> None:
+    """Refuse a bad ``[network]`` table at load time (the fault model itself lives in transport.faults)."""
+    from transport.faults import FaultModel  # late: transport.faults reports errors with ScenarioError
+
+    FaultModel.from_spec(spec, agents=agents, source=source)
 
 
 def _graph(t: Table) -> graphs.Graph:

@@ -114,13 +114,25 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         seen = asyncio.run(_interruptible(launch(scenario, out, run=run, speed=speed, duration=duration)))
+        failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
+        if failed:
+            raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"
+                               + "\n".join(_log_tail(out / "logs" / f"{a}.log") for a in failed))
         records = {a: read_records(out / "agents" / f"{a}.telemetry") for a in scenario.agent_ids
                    if (out / "agents" / f"{a}.telemetry").exists()}
-        missing = sorted(set(scenario.agent_ids) - set(records))
+        missing = sorted(a for a in scenario.agent_ids if not any(r.get("k") == "tick" for r in records.get(a, [])))
         if missing:
             raise RuntimeError(f"no telemetry from {missing}; see {out / 'logs'}")
         extra = {"launcher": {**seen, "speed": speed, "run": run}}
         return write_distributed_run(rundir, scenario, records, kind="run", duration=duration, extra=extra)
+
+
+def _log_tail(path: Path, lines: int = 8) -> str:
+    try:
+        text = path.read_text(errors="replace").splitlines()[-lines:]
+    except OSError:
+        return f"--- {path.name}: (no log)"
+    return f"--- {path.name}:\n" + "\n".join(text)
 
 
 async def _interruptible(main: Any) -> Any:

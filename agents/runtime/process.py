@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import signal
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from agents.runtime.loop import SystemClock, TickPlan, run_agent
 from agents.runtime.telemetry import TelemetryWriter
 from scenarios import Scenario
 from transport import keys
+from transport.faults import FaultModel, FaultyTransport
 
 __all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
 
@@ -120,13 +122,22 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             start = started.result()
         rt = scenario.runtime
         index = scenario.agent_ids.index(opts.agent_id)
+        faults = FaultModel.from_spec(scenario.network, agents=scenario.agent_ids, source=scenario.source)
         plan = TickPlan(t0=start["t0"], rate_hz=rt.rate_of(opts.agent_id), duration=start["duration"],
-                        speed=start["speed"], jitter=rt.jitter, seed=opts.seed * 1000 + index)
+                        speed=start["speed"], jitter=rt.jitter, offset=faults.clock_offset(opts.agent_id),
+                        seed=opts.seed * 1000 + index)
         core = cores_for(scenario, opts.run)[opts.agent_id]
         with TelemetryWriter(opts.out / f"{opts.agent_id}.telemetry") as telemetry:
             telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, **start})
-            await run_agent(core, transport, plan, run=opts.run, telemetry=telemetry, clock=SystemClock(),
-                            stop=stop)
+            link: Any = transport
+            if not faults.is_none:  # the scenario's [network] faults, on this agent's outgoing links
+                if faults.crashes_of(opts.agent_id):
+                    _log.warning("%s: [[network.crash]] applies to virtual runs; crash real agents with "
+                                 "docker kill or the netns harness", opts.agent_id)
+                link = FaultyTransport(
+                    transport, faults, loop, lambda: plan.sim_time(time.time()), opts.seed,
+                    events=lambda e: telemetry.write({"k": "event", "what": "fault", **e}), time_scale=1 / plan.speed)
+            await run_agent(core, link, plan, run=opts.run, telemetry=telemetry, clock=SystemClock(), stop=stop)
             if stop.is_set():
                 telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early"})
         return 0
