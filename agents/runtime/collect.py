@@ -20,9 +20,8 @@ import contextlib
 import itertools
 import logging
 import shutil
-import signal
 import time
-from collections.abc import Coroutine, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +31,7 @@ import numpy as np
 
 from agents.rundir import RunDir, scenario_record
 from agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
+from agents.runtime.launch import interruptible
 from agents.runtime.process import control_key, encode_start
 from agents.runtime.results import write_distributed_run
 from scenarios import Scenario
@@ -239,7 +239,7 @@ def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any)
     out = Path(opts.out)
     with RunDir(out, "collect") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
-        seen = asyncio.run(_interruptible(_coordinate(scenario, opts, zenoh_options, speed=speed, duration=duration)))
+        seen = asyncio.run(interruptible(_coordinate(scenario, opts, zenoh_options, speed=speed, duration=duration)))
         records, segments = _load_telemetry(Path(opts.telemetry), scenario.agent_ids, seen["t0"])
         missing = sorted(set(scenario.agent_ids) - set(records))
         if missing:
@@ -257,18 +257,3 @@ def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any)
     rundir.write_json("tracking.json", {"tail_s": TAIL_S, "bound": opts.require_tracking, "tail_max": errors})
     ok = opts.require_tracking is None or all(e is not None and e < opts.require_tracking for e in errors.values())
     return metrics, ok
-
-
-async def _interruptible(main: Coroutine[Any, Any, Any]) -> Any:
-    """Run ``main``; SIGINT/SIGTERM cancel it and surface as KeyboardInterrupt (the run directory says so)."""
-    loop = asyncio.get_running_loop()
-    task = asyncio.ensure_future(main)
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, task.cancel)
-    try:
-        return await task
-    except asyncio.CancelledError:
-        raise KeyboardInterrupt from None
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)

@@ -21,7 +21,7 @@ from agents.runtime.results import write_distributed_run
 from agents.runtime.telemetry import read_records
 from scenarios import Scenario
 
-__all__ = ["PresenceTimeout", "launch", "mesh", "run_to_dir"]
+__all__ = ["PresenceTimeout", "interruptible", "launch", "mesh", "run_to_dir"]
 
 
 def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
@@ -113,7 +113,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
     run = run or f"run{int(time.time() * 1000) % 10**9}"
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
-        seen = asyncio.run(_interruptible(launch(scenario, out, run=run, speed=speed, duration=duration)))
+        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration)))
         failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
         if failed:
             raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"
@@ -135,7 +135,7 @@ def _log_tail(path: Path, lines: int = 8) -> str:
     return f"--- {path.name}:\n" + "\n".join(text)
 
 
-async def _interruptible(main: Any) -> Any:
+async def interruptible(main: Any) -> Any:
     """Run ``main``; SIGINT/SIGTERM cancel it (children are stopped) and surface as KeyboardInterrupt."""
     loop = asyncio.get_running_loop()
     task = asyncio.ensure_future(main)
