@@ -47,6 +47,7 @@ class MemoryBus:
         self.scheduler = scheduler
         self._endpoints: dict[str, MemoryTransport] = {}
         self._subscriptions: list[_Subscription] = []
+        self._routes: dict[str, list[_Subscription]] = {}  # key -> matching subscriptions (cleared on change)
         self._watches: list[_Watch] = []
         self._tokens: dict[str, int] = {}  # key -> number of open transports holding it
 
@@ -62,12 +63,15 @@ class MemoryBus:
 
     def _publish(self, key: str, payload: bytes) -> None:
         call_soon = self.scheduler.call_soon
-        for sub in self._subscriptions:
-            if key_matches(sub.key_expr, key):
-                call_soon(partial(sub.owner._deliver, sub.handler, key, payload))
+        route = self._routes.get(key)
+        if route is None:
+            route = self._routes[key] = [s for s in self._subscriptions if key_matches(s.key_expr, key)]
+        for sub in route:
+            call_soon(partial(sub.owner._deliver, sub.handler, key, payload))
 
     def _subscribe(self, sub: _Subscription) -> None:
         self._subscriptions.append(sub)
+        self._routes.clear()
 
     def _watch(self, watch: _Watch) -> None:
         self._watches.append(watch)
@@ -98,6 +102,7 @@ class MemoryBus:
 
     def _disconnect(self, transport: MemoryTransport) -> None:
         self._subscriptions = [s for s in self._subscriptions if s.owner is not transport]
+        self._routes.clear()
         self._watches = [w for w in self._watches if w.owner is not transport]
         for key in transport._tokens:
             self._drop_token(key)
@@ -112,6 +117,7 @@ class MemoryTransport:
         self._bus = bus
         self._closed = False
         self._tokens: list[str] = []
+        self._valid_keys: set[str] = set()
         self._published = self._delivered = self._bytes_out = self._bytes_in = 0
 
     def __repr__(self) -> str:
@@ -129,7 +135,9 @@ class MemoryTransport:
     def publish(self, key: str, payload: bytes) -> None:
         """Schedule delivery of ``payload`` to every subscription matching ``key``."""
         self._check_open("publish")
-        validate_key_expr(key, wildcards=False)
+        if key not in self._valid_keys:  # a run publishes on few keys: check each once
+            validate_key_expr(key, wildcards=False)
+            self._valid_keys.add(key)
         payload = bytes(payload)  # freeze: the sender may reuse a bytearray
         self._published += 1
         self._bytes_out += len(payload)
