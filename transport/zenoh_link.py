@@ -5,7 +5,10 @@ only copies the bytes out of the sample and hands them to the owner's loop with
 ``loop.call_soon_threadsafe``; handlers run on the loop thread.
 
 :data:`TUNED_CONFIG` (unless a config file is given): multicast scouting off (explicit
-endpoints only); ``scouting/delay`` 100 ms (``open()`` waits at most that for its connect
+endpoints only); gossip off, so each pair of peers has exactly the one link its explicit endpoints make
+(with gossip, peers also dial back, and after a partition heals the two half-sessions can merge into a
+dead one: eclipse-zenoh/zenoh#2806, seen here in 4 of 9 healed partitions);
+``scouting/delay`` 100 ms (``open()`` waits at most that for its connect
 endpoints); lease 2000 ms with 4 keep-alives per lease (a hung or cut-off peer is declared dead
 after 2 s instead of 10 s; a closed or killed one, TCP reset, at once); connect retry 250 ms
 doubling to 1000 ms (a restarted peer is back within ~1 s); unicast open/accept timeouts
@@ -61,6 +64,7 @@ _log = logging.getLogger(__name__)
 TUNED_CONFIG: Mapping[str, str] = MappingProxyType(
     {
         "scouting/multicast/enabled": "false",
+        "scouting/gossip/enabled": "false",
         "scouting/delay": "100",
         "transport/link/tx/lease": "2000",
         "transport/link/tx/keep_alive": "4",

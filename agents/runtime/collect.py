@@ -250,7 +250,7 @@ def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any)
                 shutil.copyfile(Path(opts.telemetry) / f"{agent}.telemetry", out / "agents" / f"{agent}.telemetry")
         launcher = {**seen, "speed": speed, "run": opts.run, "outages": _outages(seen["events"], duration),
                     "segments": segments, "message_gaps": _message_gaps(records)}
-        metrics = write_distributed_run(rundir, scenario, records, kind="collect", duration=duration,
+        metrics = write_distributed_run(rundir, scenario, records, kind="collect", duration=duration, speed=speed,
                                         extra={"launcher": launcher})
     errors = tracking_errors(out, scenario.graph.ids)
     metrics["tracking_per_follower"] = errors

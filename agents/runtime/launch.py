@@ -124,7 +124,8 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
         if missing:
             raise RuntimeError(f"no telemetry from {missing}; see {out / 'logs'}")
         extra = {"launcher": {**seen, "speed": speed, "run": run}}
-        return write_distributed_run(rundir, scenario, records, kind="run", duration=duration, extra=extra)
+        return write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
+                                     extra=extra)
 
 
 def _log_tail(path: Path, lines: int = 8) -> str:

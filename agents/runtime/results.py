@@ -84,7 +84,8 @@ def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mappi
 
 
 def write_distributed_run(run: RunDir, scenario: Scenario, records: Mapping[str, list[dict[str, Any]]], *,
-                          kind: str, duration: float, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                          kind: str, duration: float, speed: float | None = None,
+                          extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Merge telemetry, run the ideal reference of the same tick, write everything. Returns the metrics."""
     grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
     dt = ideal_tick(scenario)
@@ -92,7 +93,7 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Mapping[str,
     ideal, _ = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
     meta = run_meta(scenario, dt=dt, method=f"agents @ {1 / dt:g} Hz", duration=duration, kind=kind)
     rates = {a: scenario.runtime.rate_of(a) for a in records}
-    net = network_statistics(records, rates, scenario.runtime.speed)
+    net = network_statistics(records, rates, speed or scenario.runtime.speed)
     extra_metrics = {"network": net, "ideal": {"dt": dt, "method": "euler"}, **(extra or {})}
     lines = [f"- {name}: {a['ticks']} ticks, missed {a['missed_ticks']}, on time "
              f"{(a['on_time_fraction'] or 0) * 100:.1f}%, message age p50/p95 "

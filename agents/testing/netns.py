@@ -397,7 +397,7 @@ class NetnsLab:
         Actions run in a worker thread, one after the other; faults still in place at the end stay until
         healed or the lab's exit. ``cfg``: zenoh ``KEY:VALUE`` overrides for the agents and the coordinator."""
         from agents.rundir import RunDir, scenario_record
-        from agents.runtime.launch import _interruptible
+        from agents.runtime.launch import interruptible
         from agents.runtime.results import write_distributed_run
         from agents.runtime.telemetry import read_records
 
@@ -414,14 +414,15 @@ class NetnsLab:
         with RunDir(out, "netns") as rundir:
             rundir.write_json("scenario.json", scenario_record(scenario))
             # SIGINT/SIGTERM cancel the run and surface as KeyboardInterrupt (so the lab is torn down)
-            seen = asyncio.run(_interruptible(self._run(scenario, out, run_id, speed, duration, schedule,
+            seen = asyncio.run(interruptible(self._run(scenario, out, run_id, speed, duration, schedule,
                                                         presence_timeout, list(cfg))))
             paths = {a: out / "agents" / f"{a}.telemetry" for a in scenario.agent_ids}
             records = {a: read_records(p) for a, p in paths.items() if p.exists()}
             if len(records) < len(paths):
                 raise RuntimeError(f"no telemetry from {sorted(set(paths) - set(records))}; see {out / 'logs'}")
             extra = {"launcher": {**seen, "speed": speed, "run": run_id}, "netns": self.record}
-            return write_distributed_run(rundir, scenario, records, kind="netns", duration=duration, extra=extra)
+            return write_distributed_run(rundir, scenario, records, kind="netns", duration=duration, speed=speed,
+                                         extra=extra)
 
     async def _run(self, scenario: Scenario, out: Path, run_id: str, speed: float, duration: float,
                    schedule: Sequence[tuple[float, Callable[[], object]]], presence_timeout: float,
