@@ -19,7 +19,7 @@ from agents.analysis import metrics as metrics_mod
 from agents.analysis import report as report_mod
 from agents.analysis import timeseries_io
 
-__all__ = ["RunDir", "default_out_dir", "scenario_record"]
+__all__ = ["RunDir", "RunDirInUse", "default_out_dir", "require_fresh_telemetry", "scenario_record"]
 
 
 def default_out_dir(scenario_name: str, kind: str) -> Path:
@@ -34,6 +34,18 @@ def scenario_record(scenario: Any) -> dict[str, Any]:
             "graph": {"followers": scenario.graph.n, "edges": [[i + 1, j + 1, w] for i, j, w in scenario.graph.edges],
                       "leader_weights": scenario.graph.b.tolist()},
             "file": scenario.raw}
+
+
+def require_fresh_telemetry(path: Path) -> None:
+    """Refuse a run directory that already holds agent telemetry (agents append: two runs would mix)."""
+    agents = Path(path) / "agents"
+    if agents.is_dir() and any(agents.glob("*.telemetry")):
+        raise RunDirInUse(f"{path} already holds the telemetry of an earlier run ({agents}); "
+                          "choose another --out, or remove it first")
+
+
+class RunDirInUse(RuntimeError):
+    """The run directory belongs to an earlier distributed run."""
 
 
 def _write_json(path: Path, data: Any) -> None:

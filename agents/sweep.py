@@ -27,8 +27,7 @@ import numpy as np
 
 from agents.analysis.metrics import compute_metrics
 from agents.progress import Progress
-from agents.runtime.results import ideal_tick
-from agents.runtime.telemetry import merge
+from agents.runtime.results import ideal_tick, merge_run
 from agents.runtime.virtual import simulate_virtual
 from agents.simulate import ideal_run
 from scenarios import Scenario
@@ -78,8 +77,7 @@ def run_cell(scenario: Scenario, delay: float, loss: float, seed: int, duration:
         return {**row, "diverged": True, "status": f"error: {type(exc).__name__}: {exc}"}
     stats = result.fault_statistics
     row["loss_measured"] = stats.lost / stats.offered if stats.offered else None
-    grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
-    ts = merge(result.records, scenario.graph.ids, grid)
+    ts = merge_run(scenario, result.records, duration)
     with np.errstate(all="ignore"):
         metrics = compute_metrics(ts, {"followers": scenario.graph.ids}, tail=TAIL)
         tail = ts["t"] >= ts["t"][-1] - TAIL

@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
+import numpy as np
+
 from transport._fault_link import FaultInjector, FaultStatistics
 from transport._fault_model import (
     Bernoulli,
@@ -68,6 +70,7 @@ __all__ = [
     "Normal",
     "Partition",
     "Uniform",
+    "fault_seed",
 ]
 
 EventSink = Callable[[dict[str, Any]], None]
@@ -166,3 +169,12 @@ class FaultyTransport:
     def close(self) -> None:
         """Close the inner transport; messages still in flight from it are dropped and counted."""
         self.inner.close()
+
+
+def fault_seed(seed: int, model: FaultModel) -> int:
+    """The seed of a run's link streams: the run's ``seed`` mixed with the scenario's ``[network] seed``.
+
+    Real and virtual runs use it alike, so the same scenario and seed inject the same fault draws."""
+    if model.seed is None:
+        return seed
+    return int(np.random.SeedSequence([seed, model.seed]).generate_state(1, np.uint64)[0] >> 1)

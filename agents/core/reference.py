@@ -61,10 +61,10 @@ def derivatives(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np
     return {"f": df, "l": problem.leader.rhs(y["l"], u0)}, obs, u, leader
 
 
-def laplacian_operator(graph: Graph, dense_below: int = DENSE_BELOW) -> Laplacian:
-    """``L`` as a dense array for small graphs (faster there) and CSR otherwise; both are ``O(edges)``-exact."""
+def laplacian_operator(graph: Graph, dense_below: int | None = None) -> Laplacian:
+    """``L`` dense below ``dense_below`` followers (default :data:`DENSE_BELOW`; faster there), CSR above."""
     L = graph.laplacian()
-    return L.toarray() if graph.n < dense_below else L
+    return L.toarray() if graph.n < (DENSE_BELOW if dense_below is None else dense_below) else L
 
 
 def _axpy(y: Combined, h: float, dy: Combined) -> Combined:

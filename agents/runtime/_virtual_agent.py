@@ -189,10 +189,11 @@ class VirtualAgent:
         try:
             msg = decode(payload)
             check_envelope(msg, key=key, run=self.run, me=self.id, neighbours=self.senders)
+            kept = self.follower and self.core.on_message(msg, self.sched._now + self.offset)  # type: ignore[union-attr]
         except WireError as exc:
             self.rejected[exc.reason] += 1
             return
-        if self.follower and self.core.on_message(msg, self.sched._now + self.offset):  # type: ignore[union-attr]
+        if kept:
             self.received[msg.src] += 1
 
     def _on_token(self, key: str, alive: bool) -> None:

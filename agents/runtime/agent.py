@@ -24,13 +24,18 @@ import numpy as np
 from agents.core.algorithms import Algorithm, State
 from agents.core.leader import LeaderModel
 from agents.core.params import Params
+from transport.errors import WireError
 from transport.keys import validate_agent_id, validate_run_id
 from transport.wire import Message, trusted_message
 
 if TYPE_CHECKING:
     pass
 
-__all__ = ["FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
+__all__ = ["DivergedError", "FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
+
+
+class DivergedError(ValueError):
+    """An agent's estimates are no longer finite; nothing of it can go on the wire."""
 
 
 @dataclass
@@ -89,6 +94,7 @@ class FollowerCore:
         copies are dropped, while a sender that restarted (sequence numbers from 0 again, on the run's
         shared clock) is heard at once.
         """
+        self._check_fields(msg)
         old = self.mailbox.get(msg.src)
         if old is not None and (msg.stamp, msg.seq) <= (old.stamp, old.seq):
             self.stale += 1
@@ -98,6 +104,15 @@ class FollowerCore:
         self.mailbox[msg.src] = MailboxEntry(msg.fields, msg.stamp, msg.seq, now)
         self._unused.add(msg.src)
         return True
+
+    def _check_fields(self, msg: Message) -> None:
+        """A well-formed message can still carry the wrong estimates for this algorithm: refuse it."""
+        expected = self.algorithm.leader_fields if msg.src == "leader" else self.algorithm.shared
+        missing = [q for q in expected if q not in msg.fields]
+        if missing:
+            raise WireError("missing", f"{msg.src} sent {sorted(msg.fields)}; {self.algorithm.name} needs {missing}")
+        if msg.dim != self.state["x"].shape[0]:
+            raise WireError("dim", f"{msg.src} sent dim {msg.dim}, this run has dim {self.state['x'].shape[0]}")
 
     def reset(self, x: np.ndarray, v: np.ndarray | None, now: float) -> None:
         """Fresh start (crash + restart without resume): observers to zero, empty mailbox."""
@@ -127,6 +142,8 @@ class FollowerCore:
             for q in alg.shared:
                 nbr[q] += a_ij * (obs[q] - entry.values[q])
         self._rate, u = alg.rhs(self.state, obs, nbr, leader, b, p)
+        if not all(np.all(np.isfinite(v)) for v in obs.values()) or not np.all(np.isfinite(u)):
+            raise DivergedError(f"{self.id}: non-finite estimates at t = {now:g}: the run diverged")
         self._unused.clear()
         self.last = {**obs, "u": u}
         shared = {q: obs[q] for q in alg.shared}

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agents.rundir import RunDir, scenario_record
+from agents.rundir import RunDir, require_fresh_telemetry, scenario_record
 from agents.runtime.coordinator import Coordinator, PresenceTimeout
 from agents.runtime.results import write_distributed_run
 from agents.runtime.telemetry import read_records
@@ -111,6 +111,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = run or f"run{int(time.time() * 1000) % 10**9}"
+    require_fresh_telemetry(out)
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration)))

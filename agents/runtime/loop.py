@@ -110,11 +110,12 @@ def _inbox_handler(core: FollowerCore | LeaderCore, run: str, now: Callable[[], 
         try:
             msg = decode(payload)
             check_envelope(msg, key=key, run=run, me=core.id, neighbours=senders)
+            kept = isinstance(core, FollowerCore) and core.on_message(msg, now())
         except WireError as exc:
             counters.rejected[exc.reason] += 1
             log(exc, key)
             return
-        if isinstance(core, FollowerCore) and core.on_message(msg, now()):
+        if kept:
             counters.received[msg.src] += 1
 
     return handle

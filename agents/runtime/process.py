@@ -24,13 +24,14 @@ from agents.runtime.loop import SystemClock, TickPlan, run_agent
 from agents.runtime.telemetry import TelemetryWriter
 from scenarios import Scenario
 from transport import keys
-from transport.faults import FaultModel, FaultyTransport
+from transport.faults import FaultModel, FaultyTransport, fault_seed
 
 __all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
 
 _log = logging.getLogger("lftrack.agent")
 
 
+EXIT_STOPPED_EARLY = 3  # SIGINT/SIGTERM or a lost coordinator ended the agent before the run's end
 ORPHAN_GRACE_S = 30.0  # wall seconds an agent keeps running after its coordinator disappeared
 
 
@@ -135,11 +136,12 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                     _log.warning("%s: [[network.crash]] applies to virtual runs; crash real agents with "
                                  "docker kill or the netns harness", opts.agent_id)
                 link = FaultyTransport(
-                    transport, faults, loop, lambda: plan.sim_time(time.time()), opts.seed,
+                    transport, faults, loop, lambda: plan.sim_time(time.time()), fault_seed(opts.seed, faults),
                     events=lambda e: telemetry.write({"k": "event", "what": "fault", **e}), time_scale=1 / plan.speed)
             await run_agent(core, link, plan, run=opts.run, telemetry=telemetry, clock=SystemClock(), stop=stop)
             if stop.is_set():
                 telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early"})
+                return EXIT_STOPPED_EARLY
         return 0
     finally:
         transport.close()

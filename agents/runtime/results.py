@@ -15,12 +15,19 @@ from agents.runtime.telemetry import merge
 from agents.simulate import ideal_run, run_meta
 from scenarios import Scenario
 
-__all__ = ["ideal_tick", "network_statistics", "write_distributed_run"]
+__all__ = ["ideal_tick", "merge_run", "network_statistics", "write_distributed_run"]
 
 
 def ideal_tick(scenario: Scenario) -> float:
     """The ideal run "of the same tick": Euler with ``dt`` = the followers' slowest tick period."""
     return 1.0 / min(scenario.runtime.rate_of(f) for f in scenario.graph.ids)
+
+
+def merge_run(scenario: Scenario, records: Mapping[str, list[dict[str, Any]]],
+              duration: float) -> dict[str, np.ndarray]:
+    """The one merge of every distributed run: the scenario's record grid, ends held for two ticks."""
+    grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
+    return merge(records, scenario.graph.ids, grid, hold=2.0 * ideal_tick(scenario))
 
 
 def _quantiles(values: list[float]) -> dict[str, float | None]:
@@ -87,9 +94,8 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Mapping[str,
                           kind: str, duration: float, speed: float | None = None,
                           extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Merge telemetry, run the ideal reference of the same tick, write everything. Returns the metrics."""
-    grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
     dt = ideal_tick(scenario)
-    ts = merge(records, scenario.graph.ids, grid, hold=2.0 * dt)
+    ts = merge_run(scenario, records, duration)
     ideal, _ = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
     meta = run_meta(scenario, dt=dt, method=f"agents @ {1 / dt:g} Hz", duration=duration, kind=kind)
     rates = {a: scenario.runtime.rate_of(a) for a in records}

@@ -140,15 +140,10 @@ def merge(records: Mapping[str, list[dict[str, Any]]], followers: list[str], gri
     for name in ("x0", "v0", "u0"):
         if name in values:
             ts[name] = _resample(t, values[name], grid, hold)
-    per: dict[str, list[np.ndarray]] = {}
-    for fid in followers:
-        t, values = _series(records.get(fid, []))
-        for name, y in values.items():
-            per.setdefault(name, []).append(_resample(t, y, grid, hold))
-        for name in per:
-            if name not in values:
-                per[name].append(np.full((grid.size, ts["x0"].shape[1] if "x0" in ts else 1), np.nan))
-    for name, cols in per.items():
-        if len(cols) == len(followers):
-            ts[name] = np.stack(cols, axis=1)
+    series = {fid: _series(records.get(fid, [])) for fid in followers}
+    names = sorted({n for _, values in series.values() for n in values})
+    dim = ts["x0"].shape[1] if "x0" in ts else next((v.shape[1] for _, vs in series.values() for v in vs.values()), 1)
+    for name in names:  # a follower without a value (no ticks yet, crashed at once) is NaN, never dropped
+        ts[name] = np.stack([_resample(t, values[name], grid, hold) if name in values
+                             else np.full((grid.size, dim), np.nan) for t, values in series.values()], axis=1)
     return ts

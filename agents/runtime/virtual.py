@@ -26,14 +26,14 @@ import numpy as np
 
 from agents.analysis.metrics import compute_metrics, deviation_from_ideal
 from agents.progress import Progress
-from agents.rundir import RunDir, scenario_record
+from agents.rundir import RunDir, require_fresh_telemetry, scenario_record
 from agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
 from agents.runtime.agent import cores_for
-from agents.runtime.results import ideal_tick, network_statistics, write_distributed_run
-from agents.runtime.telemetry import TelemetryWriter, merge
+from agents.runtime.results import ideal_tick, merge_run, network_statistics, write_distributed_run
+from agents.runtime.telemetry import TelemetryWriter
 from agents.simulate import ideal_run, run_meta
 from scenarios import Scenario
-from transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition
+from transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition, fault_seed
 from transport.memory import MemoryBus
 
 __all__ = ["VirtualRun", "VirtualScheduler", "fault_model_of", "run_virtual", "run_virtual_to_dir",
@@ -61,12 +61,6 @@ def fault_model_of(scenario: Scenario, faults: FaultModel | None = None) -> Faul
     return FaultModel.from_spec(scenario.network, agents=scenario.agent_ids, source=scenario.source)
 
 
-def _fault_seed(seed: int, model: FaultModel) -> int:
-    if model.seed is None:
-        return seed
-    return int(np.random.SeedSequence([seed, model.seed]).generate_state(1, np.uint64)[0] >> 1)
-
-
 def _partition_events(agents: dict[str, VirtualAgent], part: Partition, what: str,
                       events: list[dict[str, Any]]) -> None:
     events.append({"t": part.start if what == "partition_start" else part.end, "kind": what,
@@ -85,8 +79,8 @@ def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int =
     sched = VirtualScheduler()
     bus = MemoryBus(sched)
     events: list[dict[str, Any]] = []
-    fault_seed = _fault_seed(seed, model)
-    injector = FaultInjector(model, seed=fault_seed, clock=sched.now, events=events.append)
+    link_seed = fault_seed(seed, model)
+    injector = FaultInjector(model, seed=link_seed, clock=sched.now, events=events.append)
     rt = scenario.runtime
     agents = {
         a: VirtualAgent(core, run=run_id, rate=rt.rate_of(a), jitter=rt.jitter, duration=duration,
@@ -110,7 +104,7 @@ def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int =
     for agent in agents.values():
         agent.records.append(agent.stats())
     return VirtualRun({a: agent.records for a, agent in agents.items()}, events, injector.statistics(),
-                      {k: dict(v) for k, v in injector.link_statistics().items()}, model, seed, fault_seed, duration)
+                      {k: dict(v) for k, v in injector.link_statistics().items()}, model, seed, link_seed, duration)
 
 
 def run_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int = 0, duration: float | None = None,
@@ -126,6 +120,7 @@ def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, An
     speed-up) and ``faults`` (what was injected).
     """
     out = Path(out)
+    require_fresh_telemetry(out)
     with RunDir(out, "virtual") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         started = time.perf_counter()  # reporting only: the run itself never reads a clock
@@ -155,8 +150,7 @@ def summarize(scenario: Scenario, records: dict[str, list[dict[str, Any]]], *, d
     also holds the ideal run's own ``tracking_tail_max`` and ``d_growth_last_tail``. Pass ``ideal`` (the
     ideal time series) to reuse one across runs.
     """
-    grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
-    ts = merge(records, scenario.graph.ids, grid)
+    ts = merge_run(scenario, records, duration)
     dt = ideal_tick(scenario)
     if ideal is None:
         ideal, _ = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")

@@ -144,6 +144,7 @@ def test_sparse_and_dense_laplacians_agree() -> None:
     old = reference.DENSE_BELOW
     try:
         reference.DENSE_BELOW = 0
+        assert not isinstance(reference.laplacian_operator(s.graph), np.ndarray)  # really the CSR path
         sparse = reference.simulate(s.problem(), duration=2.0, dt=1e-2)
     finally:
         reference.DENSE_BELOW = old

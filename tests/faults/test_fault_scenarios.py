@@ -60,7 +60,9 @@ def test_a_follower_that_restarts_fresh_reconverges(paper: Scenario, clean_run: 
     assert len(f3) == 6001 - 500 and not any(20.0 <= r["t"] < 25.0 for r in f3)
     first = next(r for r in f3 if r["t"] >= 25.0)
     assert first["v"]["d"] == [0.0] and first["age"] == {}  # fresh: d = d0, empty mailbox
-    assert np.all(np.isfinite(result.timeseries["x"]))
+    t, x = result.timeseries["t"], result.timeseries["x"]
+    down, up = (t > 20.1) & (t < 24.9), (t < 20.0) | (t > 25.1)
+    assert np.all(np.isnan(x[down, 2])) and np.all(np.isfinite(x[up]))  # the outage is a gap, not a line
     err = [window_error(result, a, a + 10)[2] for a in (30, 40, 50)]
     assert err[0] > err[1] > err[2]
     assert window_error(result, 55, 60)[2] < 1.5 * window_error(clean_run, 55, 60)[2]
