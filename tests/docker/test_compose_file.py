@@ -12,6 +12,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from compose_testkit import unavailable
 
 import scenarios
 from agents.cli import main
@@ -77,7 +78,7 @@ def test_a_scenario_file_is_bind_mounted(tmp_path: Path) -> None:
 
 
 def test_the_yaml_parses_with_merged_anchor() -> None:
-    yaml = pytest.importorskip("yaml")
+    import yaml  # PyYAML is in the [test] extra
     doc = yaml.safe_load(COMPOSE_FILE.read_text())
     leader = doc["services"]["leader"]
     assert leader["init"] is True and leader["image"] == "${LFTRACK_IMAGE:-lftrack:latest}"
@@ -87,8 +88,9 @@ def test_the_yaml_parses_with_merged_anchor() -> None:
     assert doc["services"]["router"]["profiles"] == ["router"]
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None, reason="docker-compose is not installed")
 def test_docker_compose_accepts_the_file() -> None:
+    if shutil.which("docker-compose") is None:
+        unavailable("docker-compose is not installed")
     for profile in ([], ["--profile", "router"]):
         out = subprocess.run(["docker-compose", "-f", str(COMPOSE_FILE), *profile, "config", "-q"],
                              capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)

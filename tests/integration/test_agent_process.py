@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import scenarios
 from agents.runtime.telemetry import read_records
 from transport import keys
 from transport.wire import Message, encode
@@ -54,6 +55,7 @@ async def test_non_neighbour_key_mismatch_and_garbage_are_rejected(tmp_path: Pat
     assert stats["rejected"].get("malformed", 0) + stats["rejected"].get("oversize", 0) == 5
     assert "f4" not in stats["received"]
     ticks = [r for r in records if r["k"] == "tick"]
-    assert len(ticks) >= 0.9 * duration * 100  # it kept ticking at 100 Hz throughout
+    rate = scenarios.load("paper-first-order").runtime.rate_of("f2")
+    assert len(ticks) >= 0.9 * duration * rate  # it kept ticking at its rate throughout
     assert ticks[-1]["t"] >= duration - 0.05
     assert b"rejected" in out  # logged, once per reason per interval

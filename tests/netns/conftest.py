@@ -23,7 +23,7 @@ def _netns_ready() -> None:
     try:
         check_available()
     except NetnsUnavailable as exc:
-        if os.environ.get("CI") == "true":
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
             pytest.fail(f"network-namespace tests must run in CI, but: {exc}", pytrace=False)
         pytest.skip(f"network-namespace tests: {exc}")
 
