@@ -46,6 +46,7 @@ class RuntimeSettings:
     rates: dict[str, float] = field(default_factory=dict)
     jitter: float = 0.0
     speed: float = 1.0
+    max_age: float | None = None  # opt-in: ignore a neighbour's value older than this (simulated s)
 
     def rate_of(self, agent: str) -> float:
         return self.rates.get(agent, self.rate_hz)
@@ -239,12 +240,13 @@ def _simulation(t: Table) -> SimulationSettings:
 
 
 def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
-    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed"})
+    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed", "max_age"})
     rates_t = t.table("rates")
     rates_t.refuse_unknown({"leader", *ids})
     rates = {k: rates_t.number(k, positive=True) for k in rates_t.data}
     jitter = t.number("jitter", 0.0, minimum=0.0)
     if jitter >= 1:
         raise t.error("jitter", f"tick jitter is a fraction of the period in [0, 1), got {jitter}")
+    max_age = t.number("max_age", positive=True) if t.has("max_age") else None
     return RuntimeSettings(t.number("rate_hz", 100.0, positive=True), rates, jitter,
-                           t.number("speed", 1.0, positive=True))
+                           t.number("speed", 1.0, positive=True), max_age)

@@ -215,4 +215,5 @@ class VirtualAgent:
         return {"k": "stats", "t": self.last_t, "sent": dict(self.sent), "received": dict(self.received),
                 "rejected": dict(self.rejected), "missed": 0, "ticks": self.ticks,
                 "stale": getattr(self.core, "stale", 0), "overwritten": getattr(self.core, "overwritten", 0),
+                "expired": getattr(self.core, "expired", 0),
                 "faults": faults}

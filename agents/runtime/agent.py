@@ -29,7 +29,7 @@ from transport.keys import validate_agent_id, validate_run_id
 from transport.wire import Message, trusted_message
 
 if TYPE_CHECKING:
-    pass
+    from scenarios import Scenario
 
 __all__ = ["DivergedError", "FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
 
@@ -73,8 +73,11 @@ class FollowerCore:
     """Follower ``agent_id`` running ``algorithm`` with its own ``tau_i``, ``b_i`` and neighbour weights."""
 
     def __init__(self, run: str, agent_id: str, algorithm: Algorithm, params: Params, b: float,
-                 neighbours: Mapping[str, float], x: np.ndarray, v: np.ndarray | None) -> None:
+                 neighbours: Mapping[str, float], x: np.ndarray, v: np.ndarray | None,
+                 max_age: float | None = None) -> None:
         self.id, self.algorithm, self.params, self.b = agent_id, algorithm, params, float(b)
+        self.max_age = max_age  # opt-in: a value older than this counts as not heard (a dead neighbour)
+        self.expired = 0  # mailbox entries dropped for age
         self.neighbours = dict(neighbours)
         self.senders = frozenset(self.neighbours) | ({"leader"} if self.b > 0 else frozenset())
         self.state: State = algorithm.initial_state(x, v, params)
@@ -128,6 +131,8 @@ class FollowerCore:
             self.state = {k: v + h * self._rate[k] for k, v in self.state.items()}
         self._last_tick = now
         alg, p = self.algorithm, self.params
+        if self.max_age is not None:
+            self._expire(now)
         leader_msg = self.mailbox.get("leader") if self.b > 0 else None
         zero = np.zeros_like(self.state["x"])
         leader = {q: leader_msg.values.get(q, zero) for q in ("x0", "u0", "v0")} if leader_msg else {}
@@ -148,6 +153,11 @@ class FollowerCore:
         self.last = {**obs, "u": u}
         shared = {q: obs[q] for q in alg.shared}
         return [self._outbox.message(j, now, shared) for j in self.neighbours]
+
+    def _expire(self, now: float) -> None:
+        for j in [j for j, e in self.mailbox.items() if now - e.stamp > self.max_age]:  # type: ignore[operator]
+            del self.mailbox[j]
+            self.expired += 1
 
     def ages(self, now: float) -> dict[str, float]:
         """Age (``now`` − sender's stamp) of the value used from each sender heard so far."""
@@ -187,7 +197,7 @@ class LeaderCore:
         return {"x0": self.last["x0"], "v0": self.last["v0"], "u0": self.last["u0"]}
 
 
-def cores_for(scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:
+def cores_for(scenario: Scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:
     """One core per agent of ``scenario``: ``{"leader": LeaderCore, "f1": FollowerCore, ...}``."""
     g, alg = scenario.graph, scenario.algorithm
     ids = g.ids
@@ -197,5 +207,5 @@ def cores_for(scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:
         nbrs = {ids[j]: w for j, w in g.neighbours(i).items()}
         v = None if scenario.v_init is None else scenario.v_init[i]
         cores[fid] = FollowerCore(run, fid, alg, scenario.params.for_follower(i), g.b[i], nbrs,
-                                  scenario.x_init[i], v)
+                                  scenario.x_init[i], v, scenario.runtime.max_age)
     return cores

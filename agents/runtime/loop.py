@@ -80,7 +80,8 @@ class AgentCounters:
     def as_record(self, t: float, core: FollowerCore | LeaderCore) -> dict[str, Any]:
         return {"k": "stats", "t": t, "sent": dict(self.sent), "received": dict(self.received),
                 "rejected": dict(self.rejected), "missed": self.missed, "ticks": self.ticks,
-                "stale": getattr(core, "stale", 0), "overwritten": getattr(core, "overwritten", 0)}
+                "stale": getattr(core, "stale", 0), "overwritten": getattr(core, "overwritten", 0),
+                "expired": getattr(core, "expired", 0)}
 
 
 class _RejectLog:

@@ -39,12 +39,13 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
 
 
 def _summed_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
-    total: dict[str, Any] = {"sent": {}, "received": {}, "rejected": {}, "missed": 0, "stale": 0, "overwritten": 0}
+    total: dict[str, Any] = {"sent": {}, "received": {}, "rejected": {}, "missed": 0, "stale": 0, "overwritten": 0,
+                             "expired": 0}
     for rec in (r for r in records if r.get("k") == "stats"):
         for name in ("sent", "received", "rejected"):
             for key, n in rec.get(name, {}).items():
                 total[name][key] = total[name].get(key, 0) + n
-        for name in ("missed", "stale", "overwritten"):
+        for name in ("missed", "stale", "overwritten", "expired"):
             total[name] += rec.get(name, 0)
     return total
 
@@ -78,6 +79,7 @@ def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mappi
             "rejected": stats.get("rejected", {}),
             "stale": stats.get("stale", 0),
             "overwritten": stats.get("overwritten", 0),
+            "expired": stats.get("expired", 0),  # values dropped for age (runtime.max_age)
             "message_age_s": _quantiles(agent_ages),
             "events": [r for r in recs if r.get("k") == "event"],
         }
