@@ -68,7 +68,7 @@ def main() -> None:
         tmp = Path(tmp_name)
         print("| agents | rate (Hz) | achieved / nominal | missed | on time | worst agent on time |")
         print("|---|---|---|---|---|---|")
-        for rate in (float(v) for v in args.rates.split(",")):
+        for rate in (float(v) for v in args.rates.split(",") if v):
             row = measure(_scenario(tmp, f"rate{int(rate)}", rate=rate), tmp / f"rate{int(rate)}", args.duration)
             results["rates"].append(row)
             _print(row)
