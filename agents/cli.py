@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from scenarios import ScenarioError
 
@@ -70,12 +71,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     import scenarios
     from agents.runtime.process import AgentOptions, agent_main
-    from transport.zenoh_link import ZenohOptions
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
-    zopts = ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
-                         cfg=args.cfg)
+    zopts = _zenoh_options(args)
     opts = AgentOptions(run=args.run, agent_id=args.id, out=Path(args.out), t0=args.t0, speed=args.speed,
                         duration=args.duration, start_timeout=args.start_timeout, seed=args.seed)
     try:
@@ -133,13 +132,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from agents.analysis.report import summary_table
     from agents.rundir import default_out_dir
     from agents.runtime.collect import CollectOptions, collect_to_dir
-    from transport.zenoh_link import ZenohOptions
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "collect")
-    zopts = ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
-                         cfg=args.cfg)
+    zopts = _zenoh_options(args)
     opts = CollectOptions(run=args.run, telemetry=Path(args.telemetry), out=out, speed=args.speed,
                           duration=args.duration, presence_timeout=args.presence_timeout,
                           require_tracking=args.require_tracking)
@@ -183,6 +180,25 @@ def _positive(text: str) -> float:
     return value
 
 
+def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
+    """The session flags of zenoh's own examples."""
+    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
+    p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
+    p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    p.add_argument("-c", "--config", help="zenoh configuration file")
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
+
+
+def _zenoh_options(args: argparse.Namespace) -> Any:
+    from transport.zenoh_link import ZenohOptions
+
+    return ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
+                        cfg=args.cfg)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lftrack", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -208,14 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--id", required=True, help="agent id: leader, f1, f2, ...")
     p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
-    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
-    p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
-    p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    p.add_argument("-c", "--config", help="zenoh configuration file")
-    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
-                   help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
+    _add_zenoh_flags(p)
     p.add_argument("--out", default="telemetry", help="folder for this agent's telemetry file")
     p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
     p.add_argument("--speed", type=_positive, help="simulated seconds per wall second, with --t0")
@@ -245,14 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
-    p.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
-    p.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/leader:7447 (repeatable)")
-    p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on (repeatable)")
-    p.add_argument("-c", "--config", help="zenoh configuration file")
-    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
-                   help="zenoh config entry, VALUE in JSON5 (repeatable)")
+    _add_zenoh_flags(p)
     p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
     p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")
     p.add_argument("--speed", type=_positive, help="simulated seconds per wall second (default: the scenario's)")
