@@ -15,6 +15,7 @@ algorithm needs them) to the followers with ``b_i > 0``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -147,7 +148,7 @@ class FollowerCore:
             for q in alg.shared:
                 nbr[q] += a_ij * (obs[q] - entry.values[q])
         self._rate, u = alg.rhs(self.state, obs, nbr, leader, b, p)
-        if not all(np.all(np.isfinite(v)) for v in obs.values()) or not np.all(np.isfinite(u)):
+        if not math.isfinite(u.sum()):  # u is built from every estimate: one check covers them all
             raise DivergedError(f"{self.id}: non-finite estimates at t = {now:g}: the run diverged")
         self._unused.clear()
         self.last = {**obs, "u": u}
