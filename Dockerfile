@@ -68,9 +68,10 @@ RUN set -eu; \
 # The package itself, without deps, into a separate prefix /pkgroot that the
 # final stage merges into /opt/venv: a source change rebuilds only this small
 # layer, not the ~300 MB deps layer. Keep the COPY list in sync with
-# [tool.setuptools.packages.find] in pyproject.toml.
+# [tool.setuptools] packages in pyproject.toml.
 FROM build AS pkg
 COPY README.md ./
+COPY lftrack ./lftrack
 COPY agents ./agents
 COPY transport ./transport
 COPY scenarios ./scenarios

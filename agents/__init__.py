@@ -1,3 +1,1 @@
-"""lftrack: Yan & Fang's input-observer leader-follower tracking as asynchronous agents over Zenoh."""
-
-__version__ = "0.1.0"
+"""``lftrack.agents``: the core algebra, the agent runtime, analysis and the command line."""

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from scenarios import ScenarioError
+from lftrack.scenarios import ScenarioError
 
 __all__ = ["main"]
 
@@ -29,10 +29,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    import scenarios
-    from agents.analysis.report import summary_table
-    from agents.rundir import default_out_dir
-    from agents.simulate import simulate_to_dir
+    from lftrack import scenarios
+    from lftrack.agents.analysis.report import summary_table
+    from lftrack.agents.rundir import default_out_dir
+    from lftrack.agents.simulate import simulate_to_dir
 
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "simulate")
@@ -43,18 +43,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import scenarios
-    from agents.analysis.report import summary_table
-    from agents.rundir import default_out_dir
+    from lftrack import scenarios
+    from lftrack.agents.analysis.report import summary_table
+    from lftrack.agents.rundir import default_out_dir
 
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "run")
     if args.virtual:
-        from agents.runtime.virtual import run_virtual_to_dir
+        from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
         metrics = run_virtual_to_dir(scenario, out, seed=args.seed, duration=args.duration)
     else:
-        from agents.runtime.launch import run_to_dir
+        from lftrack.agents.runtime.launch import run_to_dir
 
         metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration)
     print(summary_table(metrics))
@@ -69,8 +69,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     import asyncio
     import logging
 
-    import scenarios
-    from agents.runtime.process import AgentOptions, agent_main
+    from lftrack import scenarios
+    from lftrack.agents.runtime.process import AgentOptions, agent_main
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
@@ -85,9 +85,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    import scenarios
-    from agents.rundir import default_out_dir
-    from agents.sweep import sweep
+    from lftrack import scenarios
+    from lftrack.agents.rundir import default_out_dir
+    from lftrack.agents.sweep import sweep
 
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
@@ -113,7 +113,7 @@ def _floats(text: str) -> list[float]:
 
 
 def cmd_compose(args: argparse.Namespace) -> int:
-    from agents.compose import compose_file
+    from lftrack.agents.compose import compose_file
 
     out = Path(args.out) if args.out else None
     text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out)
@@ -128,10 +128,10 @@ def cmd_compose(args: argparse.Namespace) -> int:
 def cmd_collect(args: argparse.Namespace) -> int:
     import logging
 
-    import scenarios
-    from agents.analysis.report import summary_table
-    from agents.rundir import default_out_dir
-    from agents.runtime.collect import CollectOptions, collect_to_dir
+    from lftrack import scenarios
+    from lftrack.agents.analysis.report import summary_table
+    from lftrack.agents.rundir import default_out_dir
+    from lftrack.agents.runtime.collect import CollectOptions, collect_to_dir
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
@@ -193,7 +193,7 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _zenoh_options(args: argparse.Namespace) -> Any:
-    from transport.zenoh_link import ZenohOptions
+    from lftrack.transport.zenoh_link import ZenohOptions
 
     return ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
                         cfg=args.cfg)

@@ -1,7 +1,7 @@
 """``lftrack compose``: a docker-compose file for a scenario, one service per agent plus the collector.
 
 Every agent listens on ``tcp/0.0.0.0:7447`` in its own container and dials the neighbours it talks to
-with a larger index (:func:`agents.runtime.launch.mesh`, endpoints ``tcp/<service>:7447``); it starts
+with a larger index (:func:`lftrack.agents.runtime.launch.mesh`, endpoints ``tcp/<service>:7447``); it starts
 once those are healthy (their port is open). The ``collector`` service (``lftrack collect``) dials
 every agent, coordinates the run and writes the run directory into ``${LFTRACK_RUN_DIR}``. The agents'
 telemetry goes through the named volume ``telemetry``.
@@ -22,9 +22,9 @@ import os
 import re
 from pathlib import Path
 
-import scenarios
-from agents.runtime.launch import mesh
-from scenarios import Scenario
+from lftrack import scenarios
+from lftrack.agents.runtime.launch import mesh
+from lftrack.scenarios import Scenario
 
 __all__ = ["DEFAULT_IMAGE", "PORT", "ROUTER_IMAGE", "compose_file", "render"]
 

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from agents.analysis import metrics as metrics_mod
-from agents.analysis import report as report_mod
-from agents.analysis import timeseries_io
+from lftrack.agents.analysis import metrics as metrics_mod
+from lftrack.agents.analysis import report as report_mod
+from lftrack.agents.analysis import timeseries_io
 
 __all__ = ["RunDir", "RunDirInUse", "default_out_dir", "require_fresh_telemetry", "scenario_record"]
 
@@ -93,7 +93,7 @@ class RunDir:
         metrics.update(extra_metrics or {})
         metrics_mod.write_metrics(self.path / "metrics.json", metrics)
         if figures:
-            from agents.analysis import plots
+            from lftrack.agents.analysis import plots
 
             plots.plot_run(ts, meta, self.path, ideal=ideal)
         report_mod.write_report(self.path, metrics, meta, extra_sections)

@@ -8,10 +8,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.core.reference import simulate
-from agents.progress import Progress
-from agents.rundir import RunDir, scenario_record
-from scenarios import Scenario
+from lftrack.agents.core.reference import simulate
+from lftrack.agents.progress import Progress
+from lftrack.agents.rundir import RunDir, scenario_record
+from lftrack.scenarios import Scenario
 
 __all__ = ["ideal_run", "run_meta", "simulate_to_dir"]
 

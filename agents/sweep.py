@@ -25,13 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.analysis.metrics import compute_metrics
-from agents.progress import Progress
-from agents.runtime.results import ideal_tick, merge_run
-from agents.runtime.virtual import simulate_virtual
-from agents.simulate import ideal_run
-from scenarios import Scenario
-from transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
+from lftrack.agents.analysis.metrics import compute_metrics
+from lftrack.agents.progress import Progress
+from lftrack.agents.runtime.results import ideal_tick, merge_run
+from lftrack.agents.runtime.virtual import simulate_virtual
+from lftrack.agents.simulate import ideal_run
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
 
 __all__ = ["HEATMAPS", "SweepTable", "run_cell", "sweep"]
 

@@ -14,7 +14,7 @@ import timeit
 import msgpack
 import numpy as np
 
-from transport.wire import Message, check_envelope, decode, encode
+from lftrack.transport.wire import Message, check_envelope, decode, encode
 
 
 def main() -> None:

@@ -30,11 +30,11 @@ from typing import Any
 
 import numpy as np
 
-import scenarios
-from agents.runtime.agent import cores_for
-from transport import keys
-from transport.wire import check_envelope, decode, encode, trusted_message
-from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+from lftrack import scenarios
+from lftrack.agents.runtime.agent import cores_for
+from lftrack.transport import keys
+from lftrack.transport.wire import check_envelope, decode, encode, trusted_message
+from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
 RUN = "bench"
 

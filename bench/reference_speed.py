@@ -1,4 +1,4 @@
-"""Speed of the ideal reference simulator (``agents.core.reference.simulate``) against ``solve_ivp``.
+"""Speed of the ideal reference simulator (``lftrack.agents.core.reference.simulate``) against ``solve_ivp``.
 
 For every follower count ``N``, graph (``ring(N)`` and ``random_connected(N, extra_edges=N)``, leader at
 follower 0) and algorithm (``first-order``, ``second-order`` and the smooth baseline
@@ -11,7 +11,7 @@ follower 0) and algorithm (``first-order``, ``second-order`` and the smooth base
   ``N * steps / wall``, microseconds per step and nanoseconds per edge-step;
 * both are compared at ``T`` with a fine RK4 run (``--fine-dt``): the error is the max-abs difference of
   every recorded quantity (plant, observers, ``d``, ``u``) and of the leader state at the final time;
-* the same right-hand side (:func:`agents.core.reference.derivatives`, state packed into one flat
+* the same right-hand side (:func:`lftrack.agents.core.reference.derivatives`, state packed into one flat
   vector) is integrated by ``scipy.integrate.solve_ivp(method="RK45")`` over the same horizon at the
   loosest ``rtol = atol`` whose final error is no larger than that of the fixed-step row (searched,
   see :func:`ivp_matched`); its wall time (best of ``--repeats`` when a run is short) and the ratio
@@ -59,12 +59,12 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere without installing lftrack
     sys.path.insert(0, str(ROOT))
 
-from agents.core import graph as graphs  # noqa: E402
-from agents.core.algorithms import get_algorithm  # noqa: E402
-from agents.core.leader import LeaderModel  # noqa: E402
-from agents.core.params import Params  # noqa: E402
-from agents.core.profiles import Sine  # noqa: E402
-from agents.core.reference import RECORDED, Problem, derivatives, laplacian_operator, simulate  # noqa: E402
+from lftrack.agents.core import graph as graphs  # noqa: E402
+from lftrack.agents.core.algorithms import get_algorithm  # noqa: E402
+from lftrack.agents.core.leader import LeaderModel  # noqa: E402
+from lftrack.agents.core.params import Params  # noqa: E402
+from lftrack.agents.core.profiles import Sine  # noqa: E402
+from lftrack.agents.core.reference import RECORDED, Problem, derivatives, laplacian_operator, simulate  # noqa: E402
 
 SIZES = (5, 100, 1000, 10_000)
 GRAPHS = ("ring", "random")

@@ -18,8 +18,8 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-import scenarios
-from agents.runtime.launch import run_to_dir
+from lftrack import scenarios
+from lftrack.agents.runtime.launch import run_to_dir
 
 
 def _scenario(tmp: Path, name: str, *, rate: float, followers: int | None = None) -> scenarios.Scenario:

@@ -1,6 +1,6 @@
 """Shipped scenario files and the loader that validates them."""
 
-from scenarios.loader import (
+from lftrack.scenarios.loader import (
            RuntimeSettings,
            Scenario,
            ScenarioError,

@@ -14,13 +14,13 @@ from typing import Any
 
 import numpy as np
 
-from agents.core import graph as graphs
-from agents.core.algorithms import ALGORITHMS, Algorithm
-from agents.core.leader import LeaderModel
-from agents.core.params import REMEDIES, Params, Remedy
-from agents.core.profiles import ProfileError, profile_from_spec
-from agents.core.reference import METHODS, Problem
-from scenarios._validate import ScenarioError, Table
+from lftrack.agents.core import graph as graphs
+from lftrack.agents.core.algorithms import ALGORITHMS, Algorithm
+from lftrack.agents.core.leader import LeaderModel
+from lftrack.agents.core.params import REMEDIES, Params, Remedy
+from lftrack.agents.core.profiles import ProfileError, profile_from_spec
+from lftrack.agents.core.reference import METHODS, Problem
+from lftrack.scenarios._validate import ScenarioError, Table
 
 __all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "parse",
            "resolve", "shipped"]
@@ -154,8 +154,8 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
 
 
 def _check_network(spec: Any, agents: list[str], source: str) -> None:
-    """Refuse a bad ``[network]`` table at load time (the fault model itself lives in transport.faults)."""
-    from transport.faults import FaultModel  # late: transport.faults reports errors with ScenarioError
+    """Refuse a bad ``[network]`` table at load time (the fault model itself lives in lftrack.transport.faults)."""
+    from lftrack.transport.faults import FaultModel  # late: lftrack.transport.faults reports errors with ScenarioError
 
     FaultModel.from_spec(spec, agents=agents, source=source)
 

@@ -1,8 +1,9 @@
 """Per-link fault state: seeded random streams, the Gilbert–Elliott chain, counters and events.
 
 :class:`FaultInjector` decides, for each message offered on ``src -> dst``, which copies leave and with
-which delays (:meth:`FaultInjector.plan`). It never touches a transport; :class:`transport.faults.FaultyTransport`
-does the scheduling. See :mod:`transport.faults` for the model and the seeding rules.
+which delays (:meth:`FaultInjector.plan`). It never touches a transport;
+:class:`~lftrack.transport.faults.FaultyTransport` does the scheduling. See :mod:`lftrack.transport.faults`
+for the model and the seeding rules.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from transport._fault_model import Constant, FaultModel, GilbertElliott, LinkFaults
+from lftrack.transport._fault_model import Constant, FaultModel, GilbertElliott, LinkFaults
 
 __all__ = ["FaultInjector", "FaultStatistics", "link_seed"]
 

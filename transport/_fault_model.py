@@ -1,6 +1,6 @@
 """The fault model as data: delay and loss laws, per-link faults, partitions, crashes, clock offsets.
 
-Public names are re-exported by :mod:`transport.faults`; see its docstring for the semantics.
+Public names are re-exported by :mod:`lftrack.transport.faults`; see its docstring for the semantics.
 """
 
 from __future__ import annotations
@@ -229,7 +229,7 @@ class FaultModel:
     @classmethod
     def from_spec(cls, spec: Mapping[str, Any], *, agents: Sequence[str], source: str) -> FaultModel:
         """Parse a scenario's ``[network]`` table; errors are ``ScenarioError(source, key, message)``."""
-        from transport._fault_spec import parse_network
+        from lftrack.transport._fault_spec import parse_network
 
         return parse_network(spec, agents=list(agents), source=source)
 
@@ -259,6 +259,6 @@ class FaultModel:
 
     def to_spec(self) -> dict[str, Any]:
         """The ``[network]`` table that :meth:`from_spec` reads back into this model (JSON/TOML-ready)."""
-        from transport._fault_spec import to_spec
+        from lftrack.transport._fault_spec import to_spec
 
         return to_spec(self)

@@ -1,4 +1,4 @@
-"""A scenario's ``[network]`` table ↔ :class:`~transport.faults.FaultModel`, with errors that name the key.
+"""A scenario's ``[network]`` table ↔ :class:`~lftrack.transport.faults.FaultModel`, with errors that name the key.
 
 ::
 
@@ -26,8 +26,8 @@ from dataclasses import asdict
 from itertools import pairwise
 from typing import Any, TypeVar
 
-from scenarios._validate import ScenarioError, Table
-from transport._fault_model import (
+from lftrack.scenarios._validate import ScenarioError, Table
+from lftrack.transport._fault_model import (
     Bernoulli,
     Constant,
     Crash,

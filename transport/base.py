@@ -4,8 +4,8 @@ A transport moves opaque payloads between agents on zenoh-style keys and reports
 through liveliness tokens. Its methods are synchronous and are called only from the owner's
 event-loop (or scheduler) thread. It never calls a handler from inside ``publish``:
 every delivery is scheduled (``call_soon``), so handlers always run later, one at a time,
-on the owner's thread. Implementations: :mod:`transport.memory` (in-process, any
-scheduler, virtual time) and :mod:`transport.zenoh_link` (Eclipse Zenoh, asyncio loop).
+on the owner's thread. Implementations: :mod:`lftrack.transport.memory` (in-process, any
+scheduler, virtual time) and :mod:`lftrack.transport.zenoh_link` (Eclipse Zenoh, asyncio loop).
 
 Shared behaviour, checked by ``tests/transport/test_contract.py``:
 
@@ -15,7 +15,7 @@ Shared behaviour, checked by ``tests/transport/test_contract.py``:
   appearance and disappearance; a token disappears when its transport closes, and a key
   held by several transports disappears when the last one lets go;
 - after ``close()`` no handler runs any more and ``publish`` raises
-  :class:`~transport.errors.ClosedTransportError`; ``close()`` is idempotent.
+  :class:`~lftrack.transport.errors.ClosedTransportError`; ``close()`` is idempotent.
 """
 
 from __future__ import annotations

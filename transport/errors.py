@@ -27,7 +27,7 @@ __all__ = [
     "WireError",
 ]
 
-#: Reasons :func:`transport.wire.decode` rejects a payload for.
+#: Reasons :func:`lftrack.transport.wire.decode` rejects a payload for.
 DECODE_REASONS: tuple[str, ...] = (
     "oversize",  # longer than max_size bytes
     "malformed",  # not msgpack, not a map, or trailing bytes
@@ -38,7 +38,7 @@ DECODE_REASONS: tuple[str, ...] = (
     "dim",  # a vector is not 1..3 float64 values, or the fields disagree in length
     "unknown_field",  # a key or estimate name outside the schema
 )
-#: Reasons :func:`transport.wire.check_envelope` rejects a decoded message for.
+#: Reasons :func:`lftrack.transport.wire.check_envelope` rejects a decoded message for.
 ENVELOPE_REASONS: tuple[str, ...] = (
     "key_mismatch",  # the key's run/src/dst disagree with the payload's
     "run_mismatch",  # the message belongs to another run

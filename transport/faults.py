@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from transport._fault_link import FaultInjector, FaultStatistics
-from transport._fault_model import (
+from lftrack.transport._fault_link import FaultInjector, FaultStatistics
+from lftrack.transport._fault_model import (
     Bernoulli,
     Constant,
     Crash,
@@ -49,9 +49,9 @@ from transport._fault_model import (
     Partition,
     Uniform,
 )
-from transport.base import Handler, Scheduler, TokenHandler, Transport, TransportStatistics
-from transport.errors import ClosedTransportError, InvalidKeyError
-from transport.keys import parse_data_key
+from lftrack.transport.base import Handler, Scheduler, TokenHandler, Transport, TransportStatistics
+from lftrack.transport.errors import ClosedTransportError, InvalidKeyError
+from lftrack.transport.keys import parse_data_key
 
 __all__ = [
     "Bernoulli",
@@ -83,7 +83,7 @@ class _KeyInfo:
 
 
 class FaultyTransport:
-    """A :class:`~transport.base.Transport` that applies ``model`` to what ``inner`` publishes on data keys.
+    """A :class:`~lftrack.transport.base.Transport` that applies ``model`` to what ``inner`` publishes on data keys.
 
     Data keys are ``lftrack/<run>/<src>/<dst>``; liveliness and other keys pass through untouched.
     ``statistics()`` is the inner transport's (the protocol); :meth:`fault_statistics` counts the faults.

@@ -17,7 +17,7 @@ from __future__ import annotations
 import re
 from functools import lru_cache
 
-from transport.errors import InvalidKeyError
+from lftrack.transport.errors import InvalidKeyError
 
 __all__ = [
     "ALIVE",

@@ -19,9 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-from transport.base import Handler, Scheduler, TokenHandler, TransportStatistics
-from transport.errors import ClosedTransportError
-from transport.keys import key_matches, validate_key_expr
+from lftrack.transport.base import Handler, Scheduler, TokenHandler, TransportStatistics
+from lftrack.transport.errors import ClosedTransportError
+from lftrack.transport.keys import key_matches, validate_key_expr
 
 __all__ = ["MemoryBus", "MemoryTransport"]
 
@@ -110,7 +110,7 @@ class MemoryBus:
 
 
 class MemoryTransport:
-    """One endpoint of a :class:`MemoryBus`; implements :class:`transport.base.Transport`."""
+    """One endpoint of a :class:`MemoryBus`; implements :class:`lftrack.transport.base.Transport`."""
 
     def __init__(self, bus: MemoryBus, name: str) -> None:
         self.name = name

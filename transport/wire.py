@@ -12,7 +12,7 @@ A payload is one msgpack map with short keys::
 
 Vectors travel as raw little-endian float64 bytes (``bin``): bit-exact, a little smaller and
 10-25% faster to encode and decode than msgpack float lists (the cost does not grow with dim).
-:func:`decode` rejects anything else with a :class:`~transport.errors.WireError` whose
+:func:`decode` rejects anything else with a :class:`~lftrack.transport.errors.WireError` whose
 ``reason`` is one of :data:`REJECT_REASONS`; :func:`check_envelope` then checks the message
 against its key and the receiver.
 """
@@ -30,8 +30,8 @@ from typing import Any, NoReturn
 import msgpack
 import numpy as np
 
-from transport import keys
-from transport.errors import REJECT_REASONS, InvalidKeyError, WireError
+from lftrack.transport import keys
+from lftrack.transport.errors import REJECT_REASONS, InvalidKeyError, WireError
 
 __all__ = [
     "FIELD_NAMES",

@@ -41,9 +41,9 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any, Literal
 
-from transport.base import Handler, TokenHandler, TransportStatistics
-from transport.errors import BrokenTransportError, ClosedTransportError
-from transport.keys import validate_key_expr
+from lftrack.transport.base import Handler, TokenHandler, TransportStatistics
+from lftrack.transport.errors import BrokenTransportError, ClosedTransportError
+from lftrack.transport.keys import validate_key_expr
 
 DEFAULT_ZENOH_RUNTIME = "(rx: (worker_threads: 4))"
 os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)
@@ -184,7 +184,7 @@ threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
 
 
 class ZenohTransport:
-    """A :class:`transport.base.Transport` over one zenoh session, delivering on ``loop``."""
+    """A :class:`lftrack.transport.base.Transport` over one zenoh session, delivering on ``loop``."""
 
     def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
         """Wrap an open session (use :meth:`open`); the transport owns and closes it."""

@@ -1,6 +1,6 @@
 """Analysis of tracking runs: error metrics, timeseries files, the paper's figures, run reports.
 
-Importing this package does not import matplotlib; :mod:`agents.analysis.plots` imports it lazily
+Importing this package does not import matplotlib; :mod:`lftrack.agents.analysis.plots` imports it lazily
 when a figure is drawn, always on the Agg canvas.
 """
 

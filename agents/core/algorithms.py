@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.core.params import Params, adaptive_gain_rate, switching
+from lftrack.agents.core.params import Params, adaptive_gain_rate, switching
 
 __all__ = ["ALGORITHMS", "Algorithm", "Array", "State", "get_algorithm"]
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agents.core.profiles import Profile
+from lftrack.agents.core.profiles import Profile
 
 __all__ = ["LeaderModel"]
 

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from agents.core.algorithms import Algorithm, State
-from agents.core.graph import Graph
-from agents.core.leader import LeaderModel
-from agents.core.params import Params
+from lftrack.agents.core.algorithms import Algorithm, State
+from lftrack.agents.core.graph import Graph
+from lftrack.agents.core.leader import LeaderModel
+from lftrack.agents.core.params import Params
 
 __all__ = ["METHODS", "RECORDED", "Problem", "derivatives", "laplacian_operator", "simulate"]
 

@@ -1,4 +1,4 @@
-"""One agent in virtual time: the shell that :mod:`agents.runtime.loop` is in real time, on a discrete-event scheduler.
+"""One agent in virtual time: the real-time shell of :mod:`~lftrack.agents.runtime.loop`, on a discrete-event scheduler.
 
 It does what the asyncio shell does, in the same order and with the same records: tick on the absolute grid
 ``k / rate`` (plus seeded jitter, uniform in ``[-jitter/2, +jitter/2]`` of a period), stamp with its own clock
@@ -21,19 +21,19 @@ from typing import Any
 
 import numpy as np
 
-from agents.runtime.agent import FollowerCore, LeaderCore
-from agents.runtime.telemetry import tick_record
-from transport import keys
-from transport.errors import WireError
-from transport.faults import Crash, FaultInjector, FaultModel, FaultyTransport
-from transport.memory import MemoryBus
-from transport.wire import check_envelope, decode, encode
+from lftrack.agents.runtime.agent import FollowerCore, LeaderCore
+from lftrack.agents.runtime.telemetry import tick_record
+from lftrack.transport import keys
+from lftrack.transport.errors import WireError
+from lftrack.transport.faults import Crash, FaultInjector, FaultModel, FaultyTransport
+from lftrack.transport.memory import MemoryBus
+from lftrack.transport.wire import check_envelope, decode, encode
 
 __all__ = ["VirtualAgent", "VirtualScheduler"]
 
 
 class VirtualScheduler:
-    """A discrete-event scheduler in simulated seconds; satisfies :class:`transport.base.Scheduler`.
+    """A discrete-event scheduler in simulated seconds; satisfies :class:`lftrack.transport.base.Scheduler`.
 
     Callbacks run in ``(time, order of scheduling)`` order, so ``call_soon`` from a callback at ``t`` runs
     after everything already due at ``t`` (as on an asyncio loop, where due timers run before the
@@ -208,7 +208,7 @@ class VirtualAgent:
             self.event("peer_back", peer=agent)
 
     def stats(self) -> dict[str, Any]:
-        """The final ``stats`` record (the fields of :class:`agents.runtime.loop.AgentCounters`, plus faults)."""
+        """The final ``stats`` record (the fields of ``AgentCounters``, plus faults)."""
         mine = f"{self.id}->"
         faults = {link[len(mine):]: dict(n) for link, n in self.injector.link_statistics().items()
                   if link.startswith(mine)}

@@ -22,15 +22,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from agents.core.algorithms import Algorithm, State
-from agents.core.leader import LeaderModel
-from agents.core.params import Params
-from transport.errors import WireError
-from transport.keys import validate_agent_id, validate_run_id
-from transport.wire import Message, trusted_message
+from lftrack.agents.core.algorithms import Algorithm, State
+from lftrack.agents.core.leader import LeaderModel
+from lftrack.agents.core.params import Params
+from lftrack.transport.errors import WireError
+from lftrack.transport.keys import validate_agent_id, validate_run_id
+from lftrack.transport.wire import Message, trusted_message
 
 if TYPE_CHECKING:
-    from scenarios import Scenario
+    from lftrack.scenarios import Scenario
 
 __all__ = ["DivergedError", "FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
 
@@ -165,7 +165,7 @@ class FollowerCore:
         return {j: now - e.stamp for j, e in self.mailbox.items()}
 
     def telemetry(self) -> dict[str, np.ndarray]:
-        """What the last tick saw and did, by the names of :data:`agents.core.reference.RECORDED`."""
+        """What the last tick saw and did, by the names of :data:`lftrack.agents.core.reference.RECORDED`."""
         out = {k: self.state[k] for k in ("x", "v", "d", "x0_hat", "u0_hat") if k in self.state}
         out.update({k: v for k, v in self.last.items() if k in ("u", "x0_hat", "u0_hat", "v0_hat", "v_hat")})
         return out

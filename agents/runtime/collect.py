@@ -3,7 +3,7 @@
 For compose stacks and several machines: the agents (``lftrack agent``, started by Docker, systemd or
 by hand) write telemetry into a folder the collector can read (a shared volume). The collector waits
 for every liveliness token, hands out ``t0``, follows the run and merges the telemetry exactly as
-``lftrack run`` does (:func:`agents.runtime.results.write_distributed_run`).
+``lftrack run`` does (:func:`lftrack.agents.runtime.results.write_distributed_run`).
 
 Agents may disappear and come back during the run (a crash and a restart, a partition longer than the
 Zenoh lease). Every token change is recorded with its simulated time; an agent whose token reappears
@@ -29,12 +29,12 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from agents.rundir import RunDir, scenario_record
-from agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
-from agents.runtime.launch import interruptible
-from agents.runtime.process import control_key, encode_start
-from agents.runtime.results import write_distributed_run
-from scenarios import Scenario
+from lftrack.agents.rundir import RunDir, scenario_record
+from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
+from lftrack.agents.runtime.launch import interruptible
+from lftrack.agents.runtime.process import control_key, encode_start
+from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.scenarios import Scenario
 
 __all__ = ["CollectOptions", "RejoiningCoordinator", "collect_to_dir", "read_segments", "tracking_errors"]
 
@@ -188,7 +188,7 @@ def _message_gaps(records: Mapping[str, list[dict[str, Any]]]) -> dict[str, dict
 
 def tracking_errors(run_dir: Path, followers: list[str], tail: float = TAIL_S) -> dict[str, float | None]:
     """Per follower: max ``|x_i - x0|`` over the last ``tail`` simulated seconds (None: no data there)."""
-    from agents.analysis.timeseries_io import load_npz
+    from lftrack.agents.analysis.timeseries_io import load_npz
 
     ts, _ = load_npz(run_dir / "timeseries.npz")
     t = ts["t"]
@@ -199,7 +199,7 @@ def tracking_errors(run_dir: Path, followers: list[str], tail: float = TAIL_S) -
 
 async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: Any, *, speed: float,
                       duration: float) -> dict[str, Any]:
-    from transport.zenoh_link import ZenohTransport
+    from lftrack.transport.zenoh_link import ZenohTransport
 
     transport = ZenohTransport.open(zenoh_options, asyncio.get_running_loop())
     try:

@@ -11,9 +11,9 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-from agents.progress import Progress
-from agents.runtime.process import control_key, coordinator_key, encode_start
-from transport import keys
+from lftrack.agents.progress import Progress
+from lftrack.agents.runtime.process import control_key, coordinator_key, encode_start
+from lftrack.transport import keys
 
 __all__ = ["Coordinator", "PresenceTimeout"]
 

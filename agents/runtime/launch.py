@@ -15,11 +15,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from agents.rundir import RunDir, require_fresh_telemetry, scenario_record
-from agents.runtime.coordinator import Coordinator, PresenceTimeout
-from agents.runtime.results import write_distributed_run
-from agents.runtime.telemetry import read_records
-from scenarios import Scenario
+from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
+from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
+from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.agents.runtime.telemetry import read_records
+from lftrack.scenarios import Scenario
 
 __all__ = ["PresenceTimeout", "interruptible", "launch", "mesh", "run_to_dir"]
 
@@ -41,7 +41,7 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
 async def _spawn(scenario: Scenario, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float) -> asyncio.subprocess.Process:
     log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
-    args = [sys.executable, "-m", "agents.cli", "agent", "--scenario", scenario.source, "--id", agent,
+    args = [sys.executable, "-m", "lftrack", "agent", "--scenario", scenario.source, "--id", agent,
             "--run", run, "--listen", listen, "--out", str(out / "agents"), "--speed", repr(speed),
             "--duration", repr(duration)]
     for endpoint in connect:
@@ -77,7 +77,7 @@ async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float) 
 async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float,
                  presence_timeout: float = 60.0) -> dict[str, Any]:
     """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events)."""
-    from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+    from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
     (out / "agents").mkdir(parents=True, exist_ok=True)

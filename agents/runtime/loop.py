@@ -19,12 +19,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from agents.runtime.agent import FollowerCore, LeaderCore
-from agents.runtime.telemetry import TelemetryWriter, tick_record
-from transport import keys
-from transport.base import Transport
-from transport.errors import WireError
-from transport.wire import check_envelope, decode, encode
+from lftrack.agents.runtime.agent import FollowerCore, LeaderCore
+from lftrack.agents.runtime.telemetry import TelemetryWriter, tick_record
+from lftrack.transport import keys
+from lftrack.transport.base import Transport
+from lftrack.transport.errors import WireError
+from lftrack.transport.wire import check_envelope, decode, encode
 
 __all__ = ["AgentCounters", "Clock", "SystemClock", "TickPlan", "run_agent"]
 

@@ -19,12 +19,12 @@ from typing import Any
 
 import msgpack
 
-from agents.runtime.agent import cores_for
-from agents.runtime.loop import SystemClock, TickPlan, run_agent
-from agents.runtime.telemetry import TelemetryWriter
-from scenarios import Scenario
-from transport import keys
-from transport.faults import FaultModel, FaultyTransport, fault_seed
+from lftrack.agents.runtime.agent import cores_for
+from lftrack.agents.runtime.loop import SystemClock, TickPlan, run_agent
+from lftrack.agents.runtime.telemetry import TelemetryWriter
+from lftrack.scenarios import Scenario
+from lftrack.transport import keys
+from lftrack.transport.faults import FaultModel, FaultyTransport, fault_seed
 
 __all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
 
@@ -73,7 +73,7 @@ class AgentOptions:
 
 async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any) -> int:
     """Run one agent to the end; returns a process exit code."""
-    from transport.zenoh_link import ZenohTransport
+    from lftrack.transport.zenoh_link import ZenohTransport
 
     if opts.agent_id not in scenario.agent_ids:
         raise ValueError(f"agent id {opts.agent_id!r} is not in scenario {scenario.name}: {scenario.agent_ids}")

@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.rundir import RunDir
-from agents.runtime.telemetry import merge
-from agents.simulate import ideal_run, run_meta
-from scenarios import Scenario
+from lftrack.agents.rundir import RunDir
+from lftrack.agents.runtime.telemetry import merge
+from lftrack.agents.simulate import ideal_run, run_meta
+from lftrack.scenarios import Scenario
 
 __all__ = ["ideal_tick", "merge_run", "network_statistics", "write_distributed_run"]
 

@@ -130,7 +130,7 @@ def _resample(t: np.ndarray, y: np.ndarray, grid: np.ndarray, hold: float) -> np
 
 def merge(records: Mapping[str, list[dict[str, Any]]], followers: list[str], grid: np.ndarray, *,
           hold: float = 0.0) -> dict[str, np.ndarray]:
-    """Per-agent tick records → one time series on ``grid`` (the contract of ``agents.analysis``).
+    """Per-agent tick records → one time series on ``grid`` (the contract of ``lftrack.agents.analysis``).
 
     Values are interpolated linearly between an agent's ticks; its first and last values are held for
     ``hold`` simulated seconds (about a tick) so the grid's ends are covered. Gaps stay NaN.

@@ -1,15 +1,15 @@
 """Deterministic virtual-time runs: the real agent cores, codec and checks, on a discrete-event scheduler.
 
-Every agent is a :class:`~agents.runtime._virtual_agent.VirtualAgent` on one :class:`VirtualScheduler`
-(simulated seconds), connected through a :class:`~transport.memory.MemoryBus` and a shared
-:class:`~transport.faults.FaultInjector`, so each message is encoded, faulted, delivered, decoded and
+Every agent is a :class:`~lftrack.agents.runtime._virtual_agent.VirtualAgent` on one :class:`VirtualScheduler`
+(simulated seconds), connected through a :class:`~lftrack.transport.memory.MemoryBus` and a shared
+:class:`~lftrack.transport.faults.FaultInjector`, so each message is encoded, faulted, delivered, decoded and
 checked exactly as on the real path. Nothing reads a clock; all randomness comes from ``seed``:
 
 - tick jitter of agent ``i`` (index in ``scenario.agent_ids``): ``SeedSequence([seed, 0, i])``;
 - link faults: ``seed`` itself, or mixed with the scenario's ``network.seed`` when it has one.
 
 Same scenario, faults and seed → bit-identical records and time series. A run leaves the same run
-directory as ``lftrack run`` (:func:`agents.runtime.results.write_distributed_run`, ``kind = "virtual"``),
+directory as ``lftrack run`` (:func:`lftrack.agents.runtime.results.write_distributed_run`, ``kind = "virtual"``),
 plus ``faults.json`` (model, seeds, counters) and ``fault_events.jsonl`` (every injected fault).
 """
 
@@ -24,17 +24,17 @@ from typing import Any
 
 import numpy as np
 
-from agents.analysis.metrics import compute_metrics, deviation_from_ideal
-from agents.progress import Progress
-from agents.rundir import RunDir, require_fresh_telemetry, scenario_record
-from agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
-from agents.runtime.agent import cores_for
-from agents.runtime.results import ideal_tick, merge_run, network_statistics, write_distributed_run
-from agents.runtime.telemetry import TelemetryWriter
-from agents.simulate import ideal_run, run_meta
-from scenarios import Scenario
-from transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition, fault_seed
-from transport.memory import MemoryBus
+from lftrack.agents.analysis.metrics import compute_metrics, deviation_from_ideal
+from lftrack.agents.progress import Progress
+from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
+from lftrack.agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
+from lftrack.agents.runtime.agent import cores_for
+from lftrack.agents.runtime.results import ideal_tick, merge_run, network_statistics, write_distributed_run
+from lftrack.agents.runtime.telemetry import TelemetryWriter
+from lftrack.agents.simulate import ideal_run, run_meta
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition, fault_seed
+from lftrack.transport.memory import MemoryBus
 
 __all__ = ["VirtualRun", "VirtualScheduler", "fault_model_of", "run_virtual", "run_virtual_to_dir",
            "simulate_virtual", "summarize"]

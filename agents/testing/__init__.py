@@ -1,6 +1,6 @@
 """Test helpers for lftrack users: run a scenario (in virtual time, with faults) and ask what happened.
 
-The pytest plugin (:mod:`agents.testing.plugin`, registered as ``lftrack`` through the ``pytest11`` entry
+The pytest plugin (:mod:`lftrack.agents.testing.plugin`, registered as ``lftrack`` through the ``pytest11`` entry
 point) gives the fixture ``lftrack_run``, a wrapper around :func:`run`::
 
     def test_survives_loss(lftrack_run):
@@ -9,7 +9,7 @@ point) gives the fixture ``lftrack_run``, a wrapper around :func:`run`::
         assert result.events("peer_lost") == []
 
 ``faults`` is ``None`` (the scenario's own ``[network]`` table), a ``[network]``-style dict, or a
-:class:`~transport.faults.FaultModel` (``FaultModel.none()`` for a clean network).
+:class:`~lftrack.transport.faults.FaultModel` (``FaultModel.none()`` for a clean network).
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from agents.analysis.timeseries_io import load_npz
-from agents.runtime.telemetry import read_records
-from agents.runtime.virtual import simulate_virtual, summarize
-from scenarios import Scenario, load
-from transport.faults import FaultModel, FaultStatistics
+from lftrack.agents.analysis.timeseries_io import load_npz
+from lftrack.agents.runtime.telemetry import read_records
+from lftrack.agents.runtime.virtual import simulate_virtual, summarize
+from lftrack.scenarios import Scenario, load
+from lftrack.transport.faults import FaultModel, FaultStatistics
 
 __all__ = ["RunResult", "d_growth", "loss_rate", "ratio_to_ideal", "resolve_faults", "run", "tail_error",
            "tracking_error", "window_error"]
@@ -73,7 +73,7 @@ def run(scenario: str | Scenario, *, faults: FaultModel | Mapping[str, Any] | No
     if not virtual:
         return _real(sc, model, duration, seed, out)
     if out is not None:
-        from agents.runtime.virtual import run_virtual_to_dir
+        from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
         metrics = run_virtual_to_dir(sc, out, faults=model, duration=duration, seed=seed, progress=False)
         return _from_dir(sc, metrics, Path(out))
@@ -89,18 +89,18 @@ def _from_dir(sc: Scenario, metrics: dict[str, Any], out: Path) -> RunResult:
 
 
 def _real(sc: Scenario, model: FaultModel | None, duration: float | None, seed: int, out: Path | None) -> RunResult:
-    from agents.runtime import launch
+    from lftrack.agents.runtime import launch
 
     run_to_dir = getattr(launch, "run_to_dir", None)
     if run_to_dir is None:
-        raise NotImplementedError("real runs need agents.runtime.launch.run_to_dir, which this lftrack lacks; "
+        raise NotImplementedError("real runs need lftrack.agents.runtime.launch.run_to_dir, which this lftrack lacks; "
                                   "use virtual=True")
     params = inspect.signature(run_to_dir).parameters
     kwargs: dict[str, Any] = {"duration": duration}
     if model is not None and not model.is_none:
         if "faults" not in params:
             raise NotImplementedError("injected faults in real runs are not supported by "
-                                      "agents.runtime.launch.run_to_dir yet; use virtual=True")
+                                      "lftrack.agents.runtime.launch.run_to_dir yet; use virtual=True")
         kwargs["faults"] = model
     if "seed" in params:
         kwargs["seed"] = seed
@@ -144,9 +144,9 @@ def ratio_to_ideal(result: RunResult) -> float:
     window = result.metrics["tracking"]["tail_window"]
     ideal = result.metrics.get("ideal", {}).get("tracking_tail_max")
     if ideal is None:  # a run directory's metrics do not carry it: run the ideal of the same tick
-        from agents.analysis.metrics import compute_metrics
-        from agents.runtime.results import ideal_tick
-        from agents.simulate import ideal_run
+        from lftrack.agents.analysis.metrics import compute_metrics
+        from lftrack.agents.runtime.results import ideal_tick
+        from lftrack.agents.simulate import ideal_run
 
         dt, duration = ideal_tick(result.scenario), float(result.timeseries["t"][-1])
         ts, meta = ideal_run(result.scenario, dt=dt, method="euler", duration=duration)

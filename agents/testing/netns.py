@@ -22,8 +22,8 @@ Every fault is an event in :attr:`NetnsLab.record`, stamped when its rules start
 time, and ``applied_s``, how long they took; the rules of one fault go in in parallel). So is every agent TCP
 connection (one per socket) coming and going, sampled every 50 ms from ``/proc/<pid>/net/tcp`` during
 :meth:`~NetnsLab.run`: that is how zenoh's detection of a dead link shows (its lease expires and it closes the
-socket). ``python -m agents.testing.netns`` runs the queue server (``delay-queue``). Everything is undone on
-exit, also after an error or KeyboardInterrupt; after a SIGKILL, ``python -m agents.testing.netns cleanup``.
+socket). ``python -m lftrack.agents.testing.netns`` runs the queue server (``delay-queue``). Everything is undone on
+exit, also after an error or KeyboardInterrupt; after a SIGKILL, ``python -m lftrack.agents.testing.netns cleanup``.
 Needs root, ``ip`` and ``iptables`` (:func:`check_available` says what is missing). On a Docker host the root
 ``FORWARD`` policy is DROP with ``br_netfilter`` on, so the lab adds an ACCEPT rule for its bridge while it lives.
 """
@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Literal
 
 if TYPE_CHECKING:
-    from scenarios import Scenario
+    from lftrack.scenarios import Scenario
 
 __all__ = ["PORT", "NetnsCommandError", "NetnsLab", "NetnsUnavailable", "check_available", "cleanup_stale",
            "serve_delay_queue"]
@@ -219,7 +219,7 @@ class NetnsLab:
         """``lftrack agent`` in its namespace, listening on :meth:`endpoint` (``cfg``: zenoh ``KEY:VALUE``
         overrides); its log in ``out/logs/<id>.log``."""
         (out / "logs").mkdir(parents=True, exist_ok=True)
-        args = [sys.executable, "-m", "agents.cli", "agent", "--scenario", scenario.source, "--id", agent_id,
+        args = [sys.executable, "-m", "lftrack", "agent", "--scenario", scenario.source, "--id", agent_id,
                 "--run", run, "-l", self.endpoint(agent_id), "--out", str(out / "agents")]
         for endpoint in connect:
             args += ["-e", endpoint]
@@ -396,10 +396,10 @@ class NetnsLab:
 
         Actions run in a worker thread, one after the other; faults still in place at the end stay until
         healed or the lab's exit. ``cfg``: zenoh ``KEY:VALUE`` overrides for the agents and the coordinator."""
-        from agents.rundir import RunDir, scenario_record
-        from agents.runtime.launch import interruptible
-        from agents.runtime.results import write_distributed_run
-        from agents.runtime.telemetry import read_records
+        from lftrack.agents.rundir import RunDir, scenario_record
+        from lftrack.agents.runtime.launch import interruptible
+        from lftrack.agents.runtime.results import write_distributed_run
+        from lftrack.agents.runtime.telemetry import read_records
 
         missing = sorted(set(scenario.agent_ids) - set(self.members))
         if missing:
@@ -427,9 +427,9 @@ class NetnsLab:
     async def _run(self, scenario: Scenario, out: Path, run_id: str, speed: float, duration: float,
                    schedule: Sequence[tuple[float, Callable[[], object]]], presence_timeout: float,
                    cfg: list[str]) -> dict[str, Any]:
-        from agents.runtime.coordinator import Coordinator
-        from agents.runtime.launch import mesh
-        from transport.zenoh_link import ZenohOptions, ZenohTransport
+        from lftrack.agents.runtime.coordinator import Coordinator
+        from lftrack.agents.runtime.launch import mesh
+        from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport
 
         ids = scenario.agent_ids
         endpoints = {a: self.endpoint(a) for a in ids}
@@ -634,7 +634,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _parser() -> Any:
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m agents.testing.netns", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m lftrack.agents.testing.netns", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("delay-queue", help="hold the packets of an NFQUEUE for a delay (run inside a namespace)")
     p.add_argument("--queue", type=int, required=True, help="NFQUEUE number (iptables --queue-num)")

@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING, Any, Protocol
 import pytest
 
 if TYPE_CHECKING:  # imported lazily: loading the plugin must not slow down every pytest session
-    from agents.testing import RunResult
-    from scenarios import Scenario
-    from transport.faults import FaultModel
+    from lftrack.agents.testing import RunResult
+    from lftrack.scenarios import Scenario
+    from lftrack.transport.faults import FaultModel
 
 __all__ = ["LftrackRun", "lftrack_run"]
 
@@ -42,7 +42,7 @@ def lftrack_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., RunRe
     def _run(scenario: str | Scenario, *, faults: FaultModel | Mapping[str, Any] | None = None,
              virtual: bool = True, duration: float | None = None, seed: int = 0,
              keep_dir: bool = False) -> RunResult:
-        from agents.testing import run
+        from lftrack.agents.testing import run
 
         out = tmp_path_factory.mktemp("lftrack-run") if keep_dir or not virtual else None
         return run(scenario, faults=faults, virtual=virtual, duration=duration, seed=seed, out=out)
@@ -51,6 +51,6 @@ def lftrack_run(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., RunRe
 
 
 def pytest_report_header(config: pytest.Config) -> str:
-    import agents
+    import lftrack
 
-    return f"lftrack {agents.__version__}: fixture lftrack_run (virtual-time runs with injected faults)"
+    return f"lftrack {lftrack.__version__}: fixture lftrack_run (virtual-time runs with injected faults)"

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.analysis import TimeseriesError, deviation_from_ideal
+from lftrack.agents.analysis import TimeseriesError, deviation_from_ideal
 
 from .synthetic import RunFactory
 

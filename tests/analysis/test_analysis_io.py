@@ -11,8 +11,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from agents.analysis import TimeseriesError, load_csv, load_npz, save_csv, save_npz
-from agents.analysis.timeseries_io import META_KEY
+from lftrack.agents.analysis import TimeseriesError, load_csv, load_npz, save_csv, save_npz
+from lftrack.agents.analysis.timeseries_io import META_KEY
 
 from .synthetic import RunFactory
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from agents.analysis import (
+from lftrack.agents.analysis import (
     TimeseriesError,
     compute_metrics,
     error_signals,

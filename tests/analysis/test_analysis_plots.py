@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.analysis import plot_first_order, plot_run, plot_second_order
+from lftrack.agents.analysis import plot_first_order, plot_run, plot_second_order
 
 from .synthetic import RunFactory
 
@@ -81,5 +81,5 @@ def test_plot_run_rejects_unknown_order(run_factory: RunFactory, tmp_path: Path)
 
 
 def test_importing_analysis_does_not_import_matplotlib() -> None:
-    code = "import sys, agents.analysis; sys.exit('matplotlib' in sys.modules)"
+    code = "import sys, lftrack.agents.analysis; sys.exit('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False, timeout=60).returncode == 0

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.analysis import compute_metrics, summary_table, write_report
+from lftrack.agents.analysis import compute_metrics, summary_table, write_report
 
 from .synthetic import RunFactory
 

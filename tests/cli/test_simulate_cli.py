@@ -11,7 +11,7 @@ import numpy as np
 
 
 def lftrack(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "agents.cli", *args], cwd=cwd, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "lftrack", *args], cwd=cwd, capture_output=True, text=True,
                           timeout=240)
 
 

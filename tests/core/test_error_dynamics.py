@@ -12,12 +12,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.core import graph as graphs
-from agents.core.algorithms import get_algorithm
-from agents.core.leader import LeaderModel
-from agents.core.params import Params
-from agents.core.profiles import Sine
-from agents.core.reference import Problem, derivatives
+from lftrack.agents.core import graph as graphs
+from lftrack.agents.core.algorithms import get_algorithm
+from lftrack.agents.core.leader import LeaderModel
+from lftrack.agents.core.params import Params
+from lftrack.agents.core.profiles import Sine
+from lftrack.agents.core.reference import Problem, derivatives
 
 N_DIM = 2
 

@@ -9,13 +9,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import scenarios
-from agents.core import graph as graphs
-from agents.core.algorithms import get_algorithm
-from agents.core.leader import LeaderModel
-from agents.core.params import Params
-from agents.core.profiles import Sine
-from agents.core.reference import Problem, simulate
+from lftrack import scenarios
+from lftrack.agents.core import graph as graphs
+from lftrack.agents.core.algorithms import get_algorithm
+from lftrack.agents.core.leader import LeaderModel
+from lftrack.agents.core.params import Params
+from lftrack.agents.core.profiles import Sine
+from lftrack.agents.core.reference import Problem, simulate
 
 
 def tracking_error(ts: dict[str, np.ndarray]) -> np.ndarray:
@@ -137,7 +137,7 @@ def test_runs_are_deterministic_and_record_the_final_time() -> None:
 
 
 def test_sparse_and_dense_laplacians_agree() -> None:
-    from agents.core import reference
+    from lftrack.agents.core import reference
 
     s = scenarios.load("paper-first-order")
     dense = simulate(s.problem(), duration=2.0, dt=1e-2)

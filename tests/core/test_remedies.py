@@ -13,9 +13,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-import scenarios
-from agents.core.params import Remedy
-from agents.core.reference import simulate
+from lftrack import scenarios
+from lftrack.agents.core.params import Remedy
+from lftrack.agents.core.reference import simulate
 
 
 def _run(remedy: Remedy) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

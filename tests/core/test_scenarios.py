@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenarios
-from scenarios import ScenarioError
+from lftrack import scenarios
+from lftrack.scenarios import ScenarioError
 
 PAPER_L = np.array([[2, -1, 0, 0, -1], [-1, 2, -1, 0, 0], [0, -1, 2, -1, 0], [0, 0, -1, 2, -1], [-1, 0, 0, -1, 2]])
 

@@ -121,7 +121,7 @@ class Stack:
 
 def tracking_error(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
     """``t`` and, per follower, ``|x_i - x0|`` (max over dim) from the run's time series."""
-    from agents.analysis.timeseries_io import load_npz
+    from lftrack.agents.analysis.timeseries_io import load_npz
 
     ts, _ = load_npz(run_dir / "timeseries.npz")
     return ts["t"], np.abs(ts["x"] - ts["x0"][:, None, :]).max(axis=2)

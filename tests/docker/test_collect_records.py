@@ -7,9 +7,9 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from agents.cli import build_parser
-from agents.runtime.collect import _message_gaps, _of_run, _outages, read_segments
-from agents.runtime.telemetry import TelemetryWriter
+from lftrack.agents.cli import build_parser
+from lftrack.agents.runtime.collect import _message_gaps, _of_run, _outages, read_segments
+from lftrack.agents.runtime.telemetry import TelemetryWriter
 
 
 def _segment(path: Path, t0: float, ticks: range, *, clean: bool) -> None:

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from compose_testkit import unavailable
 
-import scenarios
-from agents.cli import main
-from agents.compose import compose_file
+from lftrack import scenarios
+from lftrack.agents.cli import main
+from lftrack.agents.compose import compose_file
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO / "docker-compose.yml"

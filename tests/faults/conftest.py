@@ -6,10 +6,10 @@ import dataclasses
 
 import pytest
 
-import scenarios
-from agents.testing import RunResult, run
-from scenarios import Scenario
-from transport.faults import FaultModel
+from lftrack import scenarios
+from lftrack.agents.testing import RunResult, run
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import FaultModel
 
 
 @pytest.fixture(scope="session")

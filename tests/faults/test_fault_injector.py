@@ -9,8 +9,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agents.runtime.virtual import VirtualScheduler
-from transport.faults import (
+from lftrack.agents.runtime.virtual import VirtualScheduler
+from lftrack.transport.faults import (
     Bernoulli,
     Constant,
     FaultInjector,
@@ -24,8 +24,8 @@ from transport.faults import (
     Partition,
     Uniform,
 )
-from transport.keys import alive_key, alive_pattern, data_key, inbox_key
-from transport.memory import MemoryBus
+from lftrack.transport.keys import alive_key, alive_pattern, data_key, inbox_key
+from lftrack.transport.memory import MemoryBus
 
 AGENTS = ("leader", "f1", "f2", "f3")
 

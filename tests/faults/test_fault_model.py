@@ -7,8 +7,8 @@ from typing import Any
 
 import pytest
 
-from scenarios import ScenarioError
-from transport.faults import (
+from lftrack.scenarios import ScenarioError
+from lftrack.transport.faults import (
     Bernoulli,
     Constant,
     Crash,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agents.testing import RunResult, run, window_error
-from scenarios import Scenario
-from transport.faults import Crash, FaultModel, Partition
+from lftrack.agents.testing import RunResult, run, window_error
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import Crash, FaultModel, Partition
 
 pytestmark = pytest.mark.timeout(120)
 

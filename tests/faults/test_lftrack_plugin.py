@@ -8,12 +8,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-import agents.runtime.launch as launch
-from agents.runtime.virtual import run_virtual_to_dir
-from agents.testing import RunResult, d_growth, loss_rate, ratio_to_ideal, tail_error
-from agents.testing.plugin import LftrackRun
-from scenarios import Scenario
-from transport.faults import Bernoulli, FaultModel, LinkFaults
+import lftrack.agents.runtime.launch as launch
+from lftrack.agents.runtime.virtual import run_virtual_to_dir
+from lftrack.agents.testing import RunResult, d_growth, loss_rate, ratio_to_ideal, tail_error
+from lftrack.agents.testing.plugin import LftrackRun
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import Bernoulli, FaultModel, LinkFaults
 
 
 def test_the_plugin_is_registered(pytestconfig: pytest.Config) -> None:

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenarios
-from agents.runtime.results import merge_run
-from agents.runtime.virtual import simulate_virtual
-from transport.faults import Crash, FaultModel
+from lftrack import scenarios
+from lftrack.agents.runtime.results import merge_run
+from lftrack.agents.runtime.virtual import simulate_virtual
+from lftrack.transport.faults import Crash, FaultModel
 
 
 def _tail_error_without_f5(max_age: float | None) -> tuple[float, dict]:

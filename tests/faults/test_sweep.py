@@ -1,4 +1,4 @@
-"""``agents.sweep``: the delay x loss grid, marked divergence, the files and the heat maps."""
+"""``lftrack.agents.sweep``: the delay x loss grid, marked divergence, the files and the heat maps."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenarios
-from agents.sweep import sweep
+from lftrack import scenarios
+from lftrack.agents.sweep import sweep
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from agents.runtime.virtual import simulate_virtual
-from agents.testing import RunResult, loss_rate, run, tail_error, window_error
-from scenarios import Scenario
-from transport.faults import Bernoulli, Constant, FaultModel, LinkFaults, Uniform
+from lftrack.agents.runtime.virtual import simulate_virtual
+from lftrack.agents.testing import RunResult, loss_rate, run, tail_error, window_error
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults, Uniform
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from agents.runtime.virtual import VirtualScheduler
+from lftrack.agents.runtime.virtual import VirtualScheduler
 
 
 def test_callbacks_run_in_time_then_scheduling_order() -> None:

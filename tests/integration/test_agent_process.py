@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenarios
-from agents.runtime.telemetry import read_records
-from transport import keys
-from transport.wire import Message, encode
-from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+from lftrack import scenarios
+from lftrack.agents.runtime.telemetry import read_records
+from lftrack.transport import keys
+from lftrack.transport.wire import Message, encode
+from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
 pytestmark = [pytest.mark.integration, pytest.mark.asyncio]
 
@@ -26,7 +26,7 @@ async def test_non_neighbour_key_mismatch_and_garbage_are_rejected(tmp_path: Pat
     endpoint = free_tcp_endpoint()
     t0, duration, speed = time.time() + 2.0, 4.0, 1.0
     proc = subprocess.Popen(
-        [sys.executable, "-m", "agents.cli", "agent", "--scenario", "paper-first-order", "--id", "f2", "--run", RUN,
+        [sys.executable, "-m", "lftrack", "agent", "--scenario", "paper-first-order", "--id", "f2", "--run", RUN,
          "--listen", endpoint, "--out", str(tmp_path), "--t0", repr(t0), "--duration", repr(duration),
          "--speed", repr(speed)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:

@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenarios
-from agents.analysis.timeseries_io import load_npz
-from agents.runtime.launch import run_to_dir
+from lftrack import scenarios
+from lftrack.agents.analysis.timeseries_io import load_npz
+from lftrack.agents.runtime.launch import run_to_dir
 
 pytestmark = [pytest.mark.integration]
 
@@ -78,7 +78,7 @@ def _agent_pids(marker: str) -> list[int]:
 
 def test_sigint_to_the_launcher_leaves_no_agent_and_says_so(tmp_path: Path) -> None:
     out = tmp_path / "interrupted"
-    proc = subprocess.Popen([sys.executable, "-m", "agents.cli", "run", "paper-first-order", "--out", str(out),
+    proc = subprocess.Popen([sys.executable, "-m", "lftrack", "run", "paper-first-order", "--out", str(out),
                              "--speed", "1"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)
     try:

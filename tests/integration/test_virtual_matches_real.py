@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scenarios
-from agents.analysis.timeseries_io import load_npz
-from agents.runtime.launch import run_to_dir
-from agents.runtime.virtual import run_virtual_to_dir
+from lftrack import scenarios
+from lftrack.agents.analysis.timeseries_io import load_npz
+from lftrack.agents.runtime.launch import run_to_dir
+from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
 pytestmark = [pytest.mark.integration]
 

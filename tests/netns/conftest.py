@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-import scenarios
-from agents.testing.netns import NetnsLab, NetnsUnavailable, check_available
-from scenarios import Scenario
+from lftrack import scenarios
+from lftrack.agents.testing.netns import NetnsLab, NetnsUnavailable, check_available
+from lftrack.scenarios import Scenario
 
 RATE_HZ = 100.0  # pinned here, so these timings do not move with the shipped scenario's tick
 

@@ -17,16 +17,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from agents.analysis.timeseries_io import load_npz
-from agents.runtime.telemetry import read_records
-from agents.testing.netns import NetnsLab
-from scenarios import Scenario
+from lftrack.agents.analysis.timeseries_io import load_npz
+from lftrack.agents.runtime.telemetry import read_records
+from lftrack.agents.testing.netns import NetnsLab
+from lftrack.scenarios import Scenario
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow, pytest.mark.timeout(150)]
 
 Lab = Callable[[Sequence[str]], NetnsLab]
 SPEED = 2.0  # 100 Hz simulated = 200 ticks per wall second per agent: holds on a busy 2-core machine
-LEASE_S = 2.0  # transport.zenoh_link.TUNED_CONFIG: transport/link/tx/lease
+LEASE_S = 2.0  # lftrack.transport.zenoh_link.TUNED_CONFIG: transport/link/tx/lease
 NO_GOSSIP = ["scouting/gossip/enabled:false"]  # no gossip autoconnect: each pair dials one way (launch.mesh)
 SPLIT = ("zenoh left a split session after the heal (known: eclipse-zenoh/zenoh#2806, mutual dialing + one-sided "
          "lease expiry merges the reconnect into the stale transport, declarations are never re-sent); here gossip "

@@ -12,9 +12,9 @@ import threading
 import pytest
 from transport_testkit import Network, Recorder
 
-from transport.base import Transport, TransportStatistics
-from transport.errors import ClosedTransportError, InvalidKeyError
-from transport.keys import alive_key, alive_pattern, data_key, inbox_key
+from lftrack.transport.base import Transport, TransportStatistics
+from lftrack.transport.errors import ClosedTransportError, InvalidKeyError
+from lftrack.transport.keys import alive_key, alive_pattern, data_key, inbox_key
 
 pytestmark = [pytest.mark.asyncio, pytest.mark.timeout(30)]
 

@@ -7,8 +7,8 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from transport.errors import InvalidKeyError
-from transport.keys import (
+from lftrack.transport.errors import InvalidKeyError
+from lftrack.transport.keys import (
     alive_key,
     alive_pattern,
     data_key,

@@ -7,9 +7,9 @@ from collections.abc import Callable
 
 import pytest
 
-from transport.base import Scheduler
-from transport.keys import alive_key, alive_pattern, data_key, inbox_key
-from transport.memory import MemoryBus
+from lftrack.transport.base import Scheduler
+from lftrack.transport.keys import alive_key, alive_pattern, data_key, inbox_key
+from lftrack.transport.memory import MemoryBus
 
 
 class StepScheduler:

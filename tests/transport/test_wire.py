@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from transport import errors
-from transport.wire import FIELD_NAMES, REJECT_REASONS, Message, WireError, check_envelope, decode, encode
+from lftrack.transport import errors
+from lftrack.transport.wire import FIELD_NAMES, REJECT_REASONS, Message, WireError, check_envelope, decode, encode
 
 
 def make(**overrides: Any) -> Message:

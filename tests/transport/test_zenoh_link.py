@@ -17,9 +17,9 @@ from typing import Any
 import pytest
 from transport_testkit import Recorder
 
-from transport.errors import BrokenTransportError
-from transport.keys import data_key, inbox_key
-from transport.zenoh_link import (
+from lftrack.transport.errors import BrokenTransportError
+from lftrack.transport.keys import data_key, inbox_key
+from lftrack.transport.zenoh_link import (
     DEFAULT_ZENOH_RUNTIME,
     TUNED_CONFIG,
     ZenohOptions,
@@ -116,7 +116,7 @@ async def test_reliable_publish_reaches_subscribers() -> None:
 
 EXIT_SCRIPT = """
 import asyncio
-from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
 async def main():
     t = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()]), asyncio.get_running_loop())

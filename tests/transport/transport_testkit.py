@@ -11,8 +11,8 @@ from collections.abc import Callable
 from contextlib import suppress
 from typing import Any, Protocol
 
-from transport.base import Transport
-from transport.memory import MemoryBus
+from lftrack.transport.base import Transport
+from lftrack.transport.memory import MemoryBus
 
 __all__ = ["MemoryNetwork", "Network", "Recorder", "ZenohNetwork"]
 
@@ -50,7 +50,7 @@ class ZenohNetwork:
     kind = "zenoh"
 
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
-        from transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+        from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
         self._loop = loop
         self._options, self._cls, self._free = ZenohOptions, ZenohTransport, free_tcp_endpoint

@@ -1,0 +1,7 @@
+"""``python -m lftrack``: the same as the ``lftrack`` console script."""
+
+import sys
+
+from lftrack.agents.cli import main
+
+sys.exit(main())
