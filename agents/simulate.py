@@ -18,6 +18,7 @@ __all__ = ["ideal_run", "run_meta", "simulate_to_dir"]
 
 def run_meta(scenario: Scenario, *, dt: float, method: str, duration: float, kind: str) -> dict[str, Any]:
     return {"scenario": scenario.name, "algorithm": scenario.algorithm.name, "order": scenario.algorithm.order,
+            "estimates": dict(scenario.algorithm.estimates), "recorded": list(scenario.algorithm.recorded),
             "followers": scenario.graph.ids, "dim": scenario.dim, "params": scenario.params.to_dict(),
             "assumed": scenario.assumed, "dt": dt, "method": method, "duration": duration, "kind": kind}
 

@@ -64,8 +64,9 @@ from lftrack.agents.core.algorithms import get_algorithm  # noqa: E402
 from lftrack.agents.core.leader import LeaderModel  # noqa: E402
 from lftrack.agents.core.params import Params  # noqa: E402
 from lftrack.agents.core.profiles import Sine  # noqa: E402
-from lftrack.agents.core.reference import RECORDED, Problem, derivatives, laplacian_operator, simulate  # noqa: E402
+from lftrack.agents.core.reference import Problem, derivatives, laplacian_operator, simulate  # noqa: E402
 
+SIGNALS = ("x", "v", "u", "x0_hat", "u0_hat", "v0_hat", "v_hat", "d")  # every follower signal of the built-ins
 SIZES = (5, 100, 1000, 10_000)
 GRAPHS = ("ring", "random")
 ALGORITHMS = ("first-order", "second-order", "consensus-first-order")
@@ -108,7 +109,7 @@ def run_fixed(problem: Problem, steps: int, dt: float, method: str) -> dict[str,
 
 def final_values(ts: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The recorded quantities and the leader state at the final time."""
-    keys = [k for k in RECORDED if k in ts] + ["x0", "v0"]
+    keys = [k for k in SIGNALS if k in ts] + ["x0", "v0"]
     return {k: np.asarray(ts[k][-1]) for k in keys}
 
 
@@ -219,7 +220,7 @@ class FlatSystem:
         y = self.unpack(v)
         _, obs, u, leader = derivatives(self.problem, self.L, self.b, self.p, self.problem.leader.u0(t), y)
         values = {**y["f"], **obs, "u": u, "x0": leader["x0"], "v0": leader["v0"]}
-        return {k: np.asarray(values[k]) for k in [*RECORDED, "x0", "v0"] if k in values}
+        return {k: np.asarray(values[k]) for k in [*SIGNALS, "x0", "v0"] if k in values}
 
 
 @dataclass

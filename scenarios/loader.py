@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from lftrack.agents.core import graph as graphs
-from lftrack.agents.core.algorithms import ALGORITHMS, Algorithm
+from lftrack.agents.core.algorithms import Algorithm, AlgorithmError, get_algorithm
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import REMEDIES, Params, Remedy
 from lftrack.agents.core.profiles import ProfileError, profile_from_spec
@@ -113,7 +113,10 @@ def load(name_or_path: str | Path) -> Scenario:
 def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     top = Table(source, data)
     top.refuse_unknown(TOP_KEYS)
-    algorithm = ALGORITHMS[top.string("algorithm", required=True, choices=ALGORITHMS)]
+    try:
+        algorithm = get_algorithm(top.string("algorithm", required=True))
+    except AlgorithmError as exc:
+        raise top.error("algorithm", str(exc)) from None
     dim = top.integer("dim", 1, minimum=1)
     if dim > 3:
         raise top.error("dim", f"positions have 1, 2 or 3 components, got {dim}")
@@ -140,7 +143,7 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         description=top.string("description", ""),
         algorithm=algorithm,
         graph=graph,
-        params=_params(top.table("params"), n),
+        params=_params(top.table("params"), n, algorithm),
         leader=leader,
         x_init=x[1:],
         v_init=None if v is None else v[1:],
@@ -214,8 +217,8 @@ def _initial(t: Table, name: str, n: int, dim: int) -> np.ndarray:
     return arr
 
 
-def _params(t: Table, n: int) -> Params:
-    t.refuse_unknown({"k1", "k2", "l", "c", "tau", "d0", "remedy"})
+def _params(t: Table, n: int, algorithm: Algorithm) -> Params:
+    t.refuse_unknown({*Params.COMMON, *algorithm.parameters})
     tau_raw = t.raw("tau", 1.0)
     tau: Any = (t.numbers("tau", length=n, minimum=0.0) if isinstance(tau_raw, list)
                 else t.number("tau", 1.0, positive=True))
@@ -230,7 +233,8 @@ def _params(t: Table, n: int) -> Params:
         raise remedy_t.error("", str(exc)) from None
     return Params(k1=t.number("k1", 1.0, positive=True), k2=t.number("k2", 2.0, positive=True),
                   l=t.number("l", 1.0, positive=True), c=t.number("c", 0.5, positive=True), tau=tau,
-                  d0=t.number("d0", 0.0, minimum=0.0), remedy=remedy)
+                  d0=t.number("d0", 0.0, minimum=0.0), remedy=remedy,
+                  extra={k: t.number(k, default) for k, default in algorithm.parameters.items()})
 
 
 def _simulation(t: Table) -> SimulationSettings:

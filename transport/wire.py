@@ -20,6 +20,7 @@ against its key and the receiver.
 from __future__ import annotations
 
 import math
+import re
 import struct
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass
@@ -34,8 +35,9 @@ from lftrack.transport import keys
 from lftrack.transport.errors import REJECT_REASONS, InvalidKeyError, WireError
 
 __all__ = [
-    "FIELD_NAMES",
+    "FIELD_NAME",
     "MAX_DIM",
+    "MAX_FIELDS",
     "REJECT_REASONS",
     "SCHEMA_VERSION",
     "Message",
@@ -48,17 +50,25 @@ __all__ = [
 
 SCHEMA_VERSION = 1
 MAX_DIM = 3
-#: Estimate names a message may carry (the leader signals, their estimates, and x_i, v_i for the baselines).
-FIELD_NAMES: frozenset[str] = frozenset({"x0", "v0", "u0", "x0_hat", "v0_hat", "u0_hat", "x", "v"})
+#: An estimate name: the algorithms declare which ones they exchange (the receiving agent checks that set).
+FIELD_NAME = re.compile(r"[a-z][a-z0-9_]{0,23}")
+MAX_FIELDS = 16  # estimate fields per message
 _KEYS = frozenset({"v", "r", "s", "d", "n", "t", "f"})
 _U64 = 2**64
 _F64 = np.dtype("<f8")
-_STRUCTS = {n: struct.Struct(f"<{n}d") for n in range(1, len(FIELD_NAMES) * MAX_DIM + 1)}
+_STRUCTS = {n: struct.Struct(f"<{n}d") for n in range(1, MAX_FIELDS * MAX_DIM + 1)}
 _SIZES = frozenset(8 * dim for dim in range(1, MAX_DIM + 1))  # bytes of one vector
 _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack  # ~30% faster than msgpack.packb
 _unpackb = msgpack.unpackb
 _frombuffer = np.frombuffer
 _isfinite = math.isfinite
+
+
+@lru_cache(maxsize=1024)
+def _names_ok(names: tuple[object, ...]) -> bool:
+    """Whether ``names`` (a message's field names, in order) are 1..MAX_FIELDS estimate names (cached)."""
+    return (0 < len(names) <= MAX_FIELDS
+            and all(type(n) is str and FIELD_NAME.fullmatch(n) is not None for n in names))
 
 
 @lru_cache(maxsize=4096)
@@ -89,7 +99,7 @@ def _freeze_vector(name: str, value: Any) -> np.ndarray:
 class Message:
     """One estimate message on the directed link ``src -> dst``.
 
-    ``fields`` maps names from :data:`FIELD_NAMES` to read-only float64 vectors of shape
+    ``fields`` maps 1..:data:`MAX_FIELDS` names (:data:`FIELD_NAME`) to read-only float64 vectors of shape
     ``(dim,)``, ``dim`` in 1..3 and equal for all fields. Construction validates and copies;
     a bad argument raises ``ValueError``/``TypeError`` (a bug in the sender, not a bad packet).
     Equality is bit-exact on the vectors.
@@ -113,10 +123,10 @@ class Message:
         if not math.isfinite(stamp):
             raise ValueError(f"stamp must be finite, got {self.stamp!r}")
         if not self.fields:
-            raise ValueError(f"a message needs at least one field from {sorted(FIELD_NAMES)}")
-        unknown = set(self.fields) - FIELD_NAMES
-        if unknown:
-            raise ValueError(f"unknown fields {sorted(unknown)}; allowed: {sorted(FIELD_NAMES)}")
+            raise ValueError(f"a message needs at least one field (at most {MAX_FIELDS})")
+        if not _names_ok(tuple(self.fields)):
+            raise ValueError(f"unknown fields {list(self.fields)!r}: at most {MAX_FIELDS}, each named like "
+                             f"{FIELD_NAME.pattern}")
         frozen = {name: _freeze_vector(name, value) for name, value in self.fields.items()}
         if len({a.shape[0] for a in frozen.values()}) != 1:
             dims = {name: a.shape[0] for name, a in frozen.items()}
@@ -183,7 +193,7 @@ def decode(payload: bytes, *, max_size: int = 4096) -> Message:
         raise WireError("type", f"stamp must be a float, got {type(stamp).__name__}")
     if not _isfinite(stamp):
         raise WireError("non_finite", f"stamp is {stamp}")
-    if type(fields) is not dict or not fields or not fields.keys() <= FIELD_NAMES:
+    if type(fields) is not dict or not _names_ok(tuple(fields)):
         _reject_fields(fields)
     blobs = tuple(fields.values())
     try:
@@ -222,9 +232,12 @@ def _reject_fields(fields: Any) -> NoReturn:
         raise WireError("type", f"'f' must be a map, got {type(fields).__name__}")
     if not fields:
         raise WireError("missing", "no estimate fields")
-    unknown = fields.keys() - FIELD_NAMES
-    if unknown:
-        raise WireError("unknown_field", f"fields {sorted(map(repr, unknown))}, allowed {sorted(FIELD_NAMES)}")
+    if len(fields) > MAX_FIELDS:
+        raise WireError("unknown_field", f"{len(fields)} fields, at most {MAX_FIELDS}")
+    bad = [n for n in fields if type(n) is not str or FIELD_NAME.fullmatch(n) is None]
+    if bad:
+        raise WireError("unknown_field", f"field names {[repr(n)[:40] for n in bad[:4]]} do not match "
+                        f"{FIELD_NAME.pattern}")
     for name, blob in fields.items():
         if type(blob) is not bytes:
             raise WireError("type", f"field {name!r} must be bin, got {type(blob).__name__}")

@@ -37,27 +37,31 @@ __all__ = [
     "write_metrics",
 ]
 
-QUANTITIES: tuple[tuple[str, str, str], ...] = (
-    ("tracking", "x", "x0"),
-    ("velocity", "v", "v0"),
-    ("x0_estimation", "x0_hat", "x0"),
-    ("u0_estimation", "u0_hat", "u0"),
-    ("v0_estimation", "v0_hat", "v0"),
-    ("v_estimation", "v_hat", "v"),
-)
-"""``(quantity, follower key, reference key)``; the reference ``v`` is the follower's own velocity."""
+PAPER_ESTIMATES: Mapping[str, str] = {"x0_hat": "x0", "u0_hat": "u0", "v0_hat": "v0", "v_hat": "v"}
+"""Estimate -> estimated quantity of the paper's observers: the default when a run declares none."""
 
-_DEVIATION_KEYS: tuple[str, ...] = ("x", "v", "u", "x0_hat", "u0_hat", "v0_hat", "v_hat")
+
+def quantities(estimates: Mapping[str, str] | None = None) -> tuple[tuple[str, str, str], ...]:
+    """``(quantity, follower key, reference key)``: tracking, velocity and one ``<ref>_estimation`` per
+    estimate (an algorithm's :attr:`~lftrack.agents.core.algorithm.Algorithm.estimates`, in a run's
+    ``meta["estimates"]``); a reference such as ``v`` is the follower's own signal."""
+    est = PAPER_ESTIMATES if estimates is None else estimates
+    return (("tracking", "x", "x0"), ("velocity", "v", "v0"),
+            *((f"{ref}_estimation", key, ref) for key, ref in est.items()))
+
+
+QUANTITIES = quantities()
 _LEADER = frozenset({"x0", "v0", "u0"})
 
 
-def error_signals(ts: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+def error_signals(ts: Mapping[str, np.ndarray],
+                  estimates: Mapping[str, str] | None = None) -> dict[str, np.ndarray]:
     """Per-follower error norms, each ``(T, N)``, for every quantity whose keys are present.
 
-    Keys of the result are those of :data:`QUANTITIES` (``"tracking"``, ``"velocity"``, ...).
+    Keys of the result are those of :func:`quantities` (``"tracking"``, ``"velocity"``, ...).
     """
     out: dict[str, np.ndarray] = {}
-    for name, key, ref in QUANTITIES:
+    for name, key, ref in quantities(estimates):
         if key not in ts or ref not in ts:
             continue
         a = follower_array(ts, key)
@@ -130,7 +134,7 @@ def compute_metrics(
     in_tail = t >= t_end - tail
     out: dict[str, Any] = {}
     n_followers = 0
-    for name, err in error_signals(ts).items():
+    for name, err in error_signals(ts, meta.get("estimates")).items():
         n_followers = err.shape[1]
         out[name] = {
             "settling_time": {_threshold_key(th): settling_time(t, err, th) for th in thresholds},
@@ -193,15 +197,16 @@ def deviation_from_ideal(
 
     The ideal run is interpolated (linearly, per component) onto the run's time grid; samples outside
     the ideal time range or with NaN are skipped. For each follower key present in both runs
-    (``x``, ``v``, ``u`` and the hats) the result holds ``max`` and ``rms`` (over samples) of the
+    (``x``, ``v``, ``u``, the estimates; not the adaptive gain ``d``) the result holds ``max`` and ``rms``
+    (over samples) of the
     Euclidean difference norm, the number of compared ``samples``, and the same per follower under
     ``per_follower`` (names from ``followers``, default ``f1..fN``).
     """
     t = _check_time(time_array(ts))
     t_ref = _check_time(time_array(ideal_ts))
     out: dict[str, Any] = {}
-    for key in _DEVIATION_KEYS:
-        if key not in ts or key not in ideal_ts:
+    for key in ts:
+        if key in ("t", "d") or key in _LEADER or key not in ideal_ts:
             continue
         a, ref = follower_array(ts, key), follower_array(ideal_ts, key)
         if a.shape[1:] != ref.shape[1:]:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -85,6 +85,31 @@ SECOND_ORDER_PANELS: tuple[_Panel, ...] = (
     ),
     _Panel("g", "input", "inputs vs the leader's", "u", "u0", None, r"$u_i$, $u_0$"),
 )
+
+
+_TITLES = {"x0": "leader position", "u0": "leader input", "v0": "leader velocity"}
+_HAT = {"x0_hat": r"$\hat x_{0,i}$", "u0_hat": r"$\hat u_{0,i}$", "v0_hat": r"$\hat v_{0,i}$", "v_hat": r"$\hat v_i$",
+        "v": "$v_i$"}
+
+
+def panels_for(meta: Mapping[str, Any]) -> tuple[_Panel, ...]:
+    """The panels of a run: the paper's figure, or — for an algorithm that declares its ``estimates`` in
+    ``meta`` — position (and velocity), one panel per estimate, and the input, in that order."""
+    order, estimates = meta.get("order"), meta.get("estimates")
+    if estimates is None:
+        return FIRST_ORDER_PANELS if order == 1 else SECOND_ORDER_PANELS
+    panels = [FIRST_ORDER_PANELS[0], *((SECOND_ORDER_PANELS[1],) if order == 2 else ())]
+    for key, ref in estimates.items():
+        leader = ref in _SYMBOL
+        title = (f"estimates of {_TITLES[ref]}" if ref in _TITLES
+                 else f"{key} vs {ref}" + ("" if leader else " (dashed)"))
+        label = f"{_HAT.get(key, key)}, {_SYMBOL.get(ref) or _HAT.get(ref, ref)}"
+        panels.append(_Panel("?", f"{ref}_estimation", title, key, ref if leader else None, None if leader else ref,
+                             label))
+    panels.append(FIRST_ORDER_PANELS[-1])
+    known = {(p.key, p.ref, p.own): p for p in (*FIRST_ORDER_PANELS, *SECOND_ORDER_PANELS)}
+    return tuple(replace(known.get((p.key, p.ref, p.own), p), letter=chr(ord("a") + k))
+                 for k, p in enumerate(panels))
 
 
 def _new_figure(figsize: tuple[float, float]) -> Figure:
@@ -222,14 +247,14 @@ def _plot_errors(
 ) -> Path | None:
     from matplotlib.ticker import LogLocator, NullLocator
 
-    errs = {k: e for k, e in error_signals(ts).items() if np.isfinite(e).any()}
+    errs = {k: e for k, e in error_signals(ts, meta.get("estimates")).items() if np.isfinite(e).any()}
     if not errs:
         return None
     t = time_array(ts)
     idx = _stride(t, max_points)
     ideal_errs: dict[str, np.ndarray] = {}
     if ideal is not None:
-        ideal_errs = error_signals(ideal)
+        ideal_errs = error_signals(ideal, meta.get("estimates"))
         ti = time_array(ideal)
         ii = _stride(ti, max_points)
     fig = _new_figure((9.0, 2.3 * len(errs) + 0.8))
@@ -268,7 +293,7 @@ def plot_first_order(
     Only panels whose follower signal is present are drawn. ``ideal`` is overlaid as thin dashed grey
     lines. Long runs are sampled down to about ``max_points`` points per line. Returns the paths.
     """
-    return _plot_figure(3, FIRST_ORDER_PANELS, ts, meta, out_dir, ideal, max_points)
+    return _plot_figure(3, panels_for({**meta, "order": 1}), ts, meta, out_dir, ideal, max_points)
 
 
 def plot_second_order(
@@ -283,7 +308,7 @@ def plot_second_order(
 
     Same conventions as :func:`plot_first_order`. Returns the paths written.
     """
-    return _plot_figure(4, SECOND_ORDER_PANELS, ts, meta, out_dir, ideal, max_points)
+    return _plot_figure(4, panels_for({**meta, "order": 2}), ts, meta, out_dir, ideal, max_points)
 
 
 def plot_run(

@@ -10,8 +10,9 @@ In continuous time ``d_i`` converges (Lemma ``u0-analysis``). In discrete time t
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -42,7 +43,10 @@ class Params:
     """Gains (the paper's names). ``tau`` may be a scalar or one value per follower.
 
     ``k2`` is used by the second-order algorithms only. ``d0`` is ``d_i(0)`` (not given in the paper).
+    ``extra`` holds an algorithm's own parameters (:attr:`Algorithm.parameters`), by name.
     """
+
+    COMMON: ClassVar[tuple[str, ...]] = ("k1", "k2", "l", "c", "tau", "d0", "remedy")
 
     k1: float = 1.0
     k2: float = 2.0
@@ -51,8 +55,10 @@ class Params:
     tau: Any = 1.0  # float, or ndarray of shape (N, 1) in the reference simulator
     d0: float = 0.0
     remedy: Remedy = field(default_factory=Remedy)
+    extra: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "extra", dict(self.extra))  # a copy (a mappingproxy would not pickle)
         for name in ("k1", "k2", "l", "c"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -69,7 +75,8 @@ class Params:
         return self if tau.ndim == 0 else Params(**{**self.__dict__, "tau": float(tau.ravel()[i])})
 
     def to_dict(self) -> dict[str, Any]:
-        out = asdict(self)
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["remedy"], out["extra"] = asdict(self.remedy), dict(self.extra)
         out["tau"] = np.asarray(self.tau, dtype=float).ravel().tolist() if np.ndim(self.tau) else self.tau
         return out
 

@@ -12,15 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from lftrack.agents.core.algorithms import Algorithm, State
+from lftrack.agents.core.algorithm import Algorithm, NeighbourEntry, State
 from lftrack.agents.core.graph import Graph
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 
-__all__ = ["METHODS", "RECORDED", "Problem", "derivatives", "laplacian_operator", "simulate"]
+__all__ = ["METHODS", "Problem", "derivatives", "laplacian_operator", "simulate"]
 
 METHODS = ("euler", "rk4")
-RECORDED = ("x", "v", "u", "x0_hat", "u0_hat", "v0_hat", "v_hat", "d")
 DENSE_BELOW = 256  # below this many followers a dense L @ Q beats CSR
 
 
@@ -57,8 +56,26 @@ def derivatives(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np
     leader = problem.leader.view(y["l"], u0)
     obs = alg.observe(y["f"], leader, b, p)
     nbr = {q: L @ obs[q] for q in alg.shared}
-    df, u = alg.rhs(y["f"], obs, nbr, leader, b, p)
+    if alg.neighbour_view:
+        df, u = _rhs_with_views(problem, obs, nbr, leader, b, p, y["f"])
+    else:
+        df, u = alg.rhs(y["f"], obs, nbr, leader, b, p)
     return {"f": df, "l": problem.leader.rhs(y["l"], u0)}, obs, u, leader
+
+
+def _rhs_with_views(problem: Problem, obs: State, nbr: State, leader: Mapping[str, np.ndarray], b: np.ndarray,
+                    p: Params, f: State) -> tuple[State, np.ndarray]:
+    """An algorithm that reads per-neighbour views: follower by follower, every value fresh (age 0)."""
+    alg, g = problem.algorithm, problem.graph
+    parts: list[tuple[State, np.ndarray]] = []
+    for i in range(g.n):
+        view = {g.ids[j]: NeighbourEntry({q: obs[q][j] for q in alg.shared}, 0.0, 0.0, w)
+                for j, w in g.neighbours(i).items()}
+        if g.b[i] > 0:
+            view["leader"] = NeighbourEntry({q: leader[q] for q in alg.leader_fields}, 0.0, 0.0, float(g.b[i]))
+        parts.append(alg.rhs({k: v[i] for k, v in f.items()}, {k: v[i] for k, v in obs.items()},
+                             {k: v[i] for k, v in nbr.items()}, leader, float(b[i, 0]), p.for_follower(i), view=view))
+    return {k: np.stack([d[k] for d, _ in parts]) for k in parts[0][0]}, np.stack([u for _, u in parts])
 
 
 def laplacian_operator(graph: Graph, dense_below: int | None = None) -> Laplacian:
@@ -90,7 +107,7 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
     """Integrate the ideal system from 0 to ``duration`` with fixed step ``dt``.
 
     Returns the time series: ``t`` (T,), leader ``x0``, ``v0``, ``u0`` (T, dim) and every recorded
-    follower quantity of :data:`RECORDED` the algorithm has, shape (T, N, dim). The grid is every
+    follower signal the algorithm records (:attr:`Algorithm.recorded`), shape (T, N, dim). The grid is every
     ``record_dt`` (rounded to a multiple of ``dt``; default every step) and always holds the final time.
     """
     if method not in METHODS:
@@ -111,6 +128,7 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
         return derivatives(problem, L, b, p, u0_half[half], y)[0]
 
     y = problem.initial_state()
+    recorded = problem.algorithm.recorded
     out: dict[str, np.ndarray] = {}
     n_rec, row = len(rec_steps), 0
     for k in range(steps + 1):
@@ -119,7 +137,7 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
             values = {**y["f"], **obs, "u": u, **{f"{q}_l": leader[q] for q in ("x0", "v0", "u0")}}
             if not out:
                 out = {name: np.empty((n_rec, *np.shape(v))) for name, v in values.items()
-                       if name in RECORDED or name.endswith("_l")}
+                       if name in recorded or name.endswith("_l")}
             for name in out:
                 out[name][row] = values[name]
             row += 1

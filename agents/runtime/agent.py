@@ -1,7 +1,7 @@
-"""One agent's state machine over the core algebra: messages in, ticks, messages out. No I/O, no clock.
+"""Agent cores: one agent's state machine over the core algebra — messages in, ticks, messages out. No I/O, no clock.
 
-A follower keeps the latest value received from each neighbour (its **mailbox**, with the value's
-age) and, on each tick at simulated time ``now``:
+Every core satisfies :class:`AgentCore`. A follower keeps the latest value received from each sender (its
+**mailbox**, with the value's stamp and arrival) and, on each tick at simulated time ``now``:
 
 1. advances its state over the time that really elapsed since its last tick (explicit Euler with the
    derivative of the last tick: the same step as the reference simulator with ``dt`` = tick);
@@ -9,8 +9,8 @@ age) and, on each tick at simulated time ``now``:
    (a neighbour not heard from yet is left out; the leader term counts once the leader is heard);
 3. computes its derivative and control, and returns the messages for its neighbours.
 
-The leader integrates its own dynamics the same way and sends ``x0`` (and ``u0``/``v0`` where the
-algorithm needs them) to the followers with ``b_i > 0``.
+The leader integrates its own dynamics the same way and sends the algorithm's leader fields to the followers
+with ``b_i > 0``.
 """
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 
-from lftrack.agents.core.algorithms import Algorithm, State
+from lftrack.agents.core.algorithm import Algorithm, NeighbourEntry, State
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 from lftrack.transport.errors import WireError
@@ -32,11 +32,50 @@ from lftrack.transport.wire import Message, trusted_message
 if TYPE_CHECKING:
     from lftrack.scenarios import Scenario
 
-__all__ = ["DivergedError", "FollowerCore", "LeaderCore", "MailboxEntry", "cores_for"]
+__all__ = ["AgentCore", "CoreStatistics", "DivergedError", "FollowerCore", "LeaderCore", "MailboxEntry",
+           "cores_for"]
 
 
-class DivergedError(ValueError):
-    """An agent's estimates are no longer finite; nothing of it can go on the wire."""
+class DivergedError(ArithmeticError):
+    """An agent's estimates are no longer finite; nothing of it can go on the wire. Not a bad packet, not a bug."""
+
+
+class CoreStatistics(NamedTuple):
+    """What a core did with the messages it was handed (immutable snapshot)."""
+
+    stale: int  # older (by sender stamp, then seq) than what the mailbox held: dropped
+    overwritten: int  # mailbox values replaced before any tick used them
+    expired: int  # mailbox values dropped for age (runtime.max_age)
+
+
+class AgentCore(Protocol):
+    """The contract between an agent's core and the shell that runs it (checked by tests/runtime)."""
+
+    id: str
+    senders: frozenset[str]  # whose messages it takes
+    targets: tuple[str, ...]  # whom its ticks send to
+
+    def on_message(self, msg: Message, now: float) -> bool:
+        """Offer an envelope-checked message; returns whether it was kept. Raises WireError for wrong fields."""
+        ...
+
+    def tick(self, now: float) -> list[Message]:
+        """Advance to ``now``; the messages of this tick. Raises :class:`DivergedError`."""
+        ...
+
+    def restart(self, now: float, *, resume: bool, down_for: float = 0.0) -> None:
+        """Back up after ``down_for`` s down (plant held: ``u = 0``); observers kept (``resume``) or fresh."""
+        ...
+
+    def ages(self, now: float) -> dict[str, float]:
+        """Age (``now`` − sender's stamp) of the value held from each sender."""
+        ...
+
+    def telemetry(self) -> dict[str, np.ndarray]:
+        """The recorded signals of the last tick."""
+        ...
+
+    def statistics(self) -> CoreStatistics: ...
 
 
 @dataclass
@@ -70,6 +109,24 @@ class _Outbox:
         return trusted_message(self.run, self.src, dst, n, now, fields)
 
 
+class _Euler:
+    """Explicit Euler over the time that really elapsed, with the derivative of the previous tick."""
+
+    def __init__(self) -> None:
+        self.last_tick: float | None = None
+        self.rate: State | None = None
+
+    def advance(self, state: State, now: float) -> State:
+        if self.rate is not None and self.last_tick is not None:
+            h = now - self.last_tick
+            state = {k: v + h * self.rate[k] for k, v in state.items()}
+        self.last_tick = now
+        return state
+
+    def restart(self, now: float) -> None:
+        self.last_tick, self.rate = now, None
+
+
 class FollowerCore:
     """Follower ``agent_id`` running ``algorithm`` with its own ``tau_i``, ``b_i`` and neighbour weights."""
 
@@ -78,17 +135,15 @@ class FollowerCore:
                  max_age: float | None = None) -> None:
         self.id, self.algorithm, self.params, self.b = agent_id, algorithm, params, float(b)
         self.max_age = max_age  # opt-in: a value older than this counts as not heard (a dead neighbour)
-        self.expired = 0  # mailbox entries dropped for age
         self.neighbours = dict(neighbours)
+        self.targets = tuple(self.neighbours)
         self.senders = frozenset(self.neighbours) | ({"leader"} if self.b > 0 else frozenset())
         self.state: State = algorithm.initial_state(x, v, params)
         self.mailbox: dict[str, MailboxEntry] = {}
-        self.stale = 0  # messages older (by seq) than what the mailbox holds, dropped
-        self.overwritten = 0  # mailbox values replaced before any tick used them
+        self._stale = self._overwritten = self._expired = 0
         self._unused: set[str] = set()
         self._outbox = _Outbox(run, agent_id)
-        self._last_tick: float | None = None
-        self._rate: State | None = None
+        self._step = _Euler()
         self.last: dict[str, np.ndarray] = {}  # observations and u of the last tick (telemetry)
 
     def on_message(self, msg: Message, now: float) -> bool:
@@ -101,10 +156,10 @@ class FollowerCore:
         self._check_fields(msg)
         old = self.mailbox.get(msg.src)
         if old is not None and (msg.stamp, msg.seq) <= (old.stamp, old.seq):
-            self.stale += 1
+            self._stale += 1
             return False
         if old is not None and msg.src in self._unused:
-            self.overwritten += 1
+            self._overwritten += 1
         self.mailbox[msg.src] = MailboxEntry(msg.fields, msg.stamp, msg.seq, now)
         self._unused.add(msg.src)
         return True
@@ -118,19 +173,21 @@ class FollowerCore:
         if msg.dim != self.state["x"].shape[0]:
             raise WireError("dim", f"{msg.src} sent dim {msg.dim}, this run has dim {self.state['x'].shape[0]}")
 
-    def reset(self, x: np.ndarray, v: np.ndarray | None, now: float) -> None:
-        """Fresh start (crash + restart without resume): observers to zero, empty mailbox."""
-        self.state = self.algorithm.initial_state(x, v, self.params)
+    def restart(self, now: float, *, resume: bool, down_for: float = 0.0) -> None:
+        """Back up: the plant held still while down (``x`` moved on with ``v``); empty mailbox."""
+        state = {k: v.copy() for k, v in self.state.items()}
+        if "v" in state:
+            state["x"] = state["x"] + down_for * state["v"]
+        if not resume:
+            state = self.algorithm.initial_state(state["x"], state.get("v"), self.params)
+        self.state = state
         self.mailbox.clear()
         self._unused.clear()
-        self._last_tick, self._rate = now, None
+        self._step.restart(now)
 
     def tick(self, now: float) -> list[Message]:
         """Advance to ``now`` and return this tick's messages to the neighbours."""
-        if self._rate is not None and self._last_tick is not None:
-            h = now - self._last_tick
-            self.state = {k: v + h * self._rate[k] for k, v in self.state.items()}
-        self._last_tick = now
+        self.state = self._step.advance(self.state, now)
         alg, p = self.algorithm, self.params
         if self.max_age is not None:
             self._expire(now)
@@ -147,55 +204,79 @@ class FollowerCore:
                 continue
             for q in alg.shared:
                 nbr[q] += a_ij * (obs[q] - entry.values[q])
-        self._rate, u = alg.rhs(self.state, obs, nbr, leader, b, p)
+        if alg.neighbour_view:
+            self._step.rate, u = alg.rhs(self.state, obs, nbr, leader, b, p, view=self.view(now))
+        else:
+            self._step.rate, u = alg.rhs(self.state, obs, nbr, leader, b, p)
         if not math.isfinite(u.sum()):  # u is built from every estimate: one check covers them all
             raise DivergedError(f"{self.id}: non-finite estimates at t = {now:g}: the run diverged")
         self._unused.clear()
         self.last = {**obs, "u": u}
         shared = {q: obs[q] for q in alg.shared}
-        return [self._outbox.message(j, now, shared) for j in self.neighbours]
+        return [self._outbox.message(j, now, shared) for j in self.targets]
+
+    def view(self, now: float) -> dict[str, NeighbourEntry]:
+        """The per-sender view of the mailbox (values, stamps, ages, weights)."""
+        weight = {**self.neighbours, "leader": self.b}
+        return {j: NeighbourEntry(e.values, e.stamp, now - e.stamp, weight[j]) for j, e in self.mailbox.items()}
 
     def _expire(self, now: float) -> None:
         for j in [j for j, e in self.mailbox.items() if now - e.stamp > self.max_age]:  # type: ignore[operator]
             del self.mailbox[j]
-            self.expired += 1
+            self._expired += 1
 
     def ages(self, now: float) -> dict[str, float]:
-        """Age (``now`` − sender's stamp) of the value used from each sender heard so far."""
         return {j: now - e.stamp for j, e in self.mailbox.items()}
 
     def telemetry(self) -> dict[str, np.ndarray]:
-        """What the last tick saw and did, by the names of :data:`lftrack.agents.core.reference.RECORDED`."""
-        out = {k: self.state[k] for k in ("x", "v", "d", "x0_hat", "u0_hat") if k in self.state}
-        out.update({k: v for k, v in self.last.items() if k in ("u", "x0_hat", "u0_hat", "v0_hat", "v_hat")})
-        return out
+        """What the last tick saw and did: the algorithm's recorded signals (observations over states)."""
+        last, state = self.last, self.state
+        return {k: last[k] if k in last else state[k] for k in self.algorithm.recorded if k in last or k in state}
+
+    def statistics(self) -> CoreStatistics:
+        return CoreStatistics(self._stale, self._overwritten, self._expired)
 
 
 class LeaderCore:
     """The leader: its dynamics and input profile; sends ``fields`` to the followers it talks to."""
 
+    senders: frozenset[str] = frozenset()  # nobody talks to the leader
+
     def __init__(self, run: str, model: LeaderModel, fields: tuple[str, ...], followers: Mapping[str, float]) -> None:
         self.id, self.model, self.fields = "leader", model, fields
-        self.followers = [f for f, b in followers.items() if b > 0]
+        self.targets = tuple(f for f, b in followers.items() if b > 0)
         self.state: State = model.initial_state()
         self._outbox = _Outbox(run, "leader")
-        self._last_tick: float | None = None
-        self._rate: State | None = None
+        self._step = _Euler()
         self.last: dict[str, np.ndarray] = {}
 
+    def on_message(self, msg: Message, now: float) -> bool:
+        return False  # the envelope check already refuses every sender (senders is empty)
+
     def tick(self, now: float) -> list[Message]:
-        if self._rate is not None and self._last_tick is not None:
-            h = now - self._last_tick
-            self.state = {k: v + h * self._rate[k] for k, v in self.state.items()}
-        self._last_tick = now
+        self.state = self._step.advance(self.state, now)
         u0 = self.model.u0(now)
-        self._rate = self.model.rhs(self.state, u0)
+        self._step.rate = self.model.rhs(self.state, u0)
         self.last = self.model.view(self.state, u0)
+        if not math.isfinite(sum(float(v.sum()) for v in self.last.values())):
+            raise DivergedError(f"leader: non-finite state at t = {now:g}")
         values = {q: self.last[q] for q in self.fields}
-        return [self._outbox.message(f, now, values) for f in self.followers]
+        return [self._outbox.message(f, now, values) for f in self.targets]
+
+    def restart(self, now: float, *, resume: bool, down_for: float = 0.0) -> None:
+        """The leader has no observers: it always resumes, its plant having moved on with ``v0``."""
+        if self.model.order == 2:
+            self.state = {**self.state, "x": self.state["x"] + down_for * self.state["v"]}
+        self._step.restart(now)
+
+    def ages(self, now: float) -> dict[str, float]:
+        return {}
 
     def telemetry(self) -> dict[str, np.ndarray]:
         return {"x0": self.last["x0"], "v0": self.last["v0"], "u0": self.last["u0"]}
+
+    def statistics(self) -> CoreStatistics:
+        return CoreStatistics(0, 0, 0)
 
 
 def cores_for(scenario: Scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:

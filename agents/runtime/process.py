@@ -21,6 +21,7 @@ import msgpack
 
 from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.loop import SystemClock, TickPlan, run_agent
+from lftrack.agents.runtime.shell import AgentShell, RejectLog
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.scenarios import Scenario
 from lftrack.transport import keys
@@ -32,6 +33,7 @@ _log = logging.getLogger("lftrack.agent")
 
 
 EXIT_STOPPED_EARLY = 3  # SIGINT/SIGTERM or a lost coordinator ended the agent before the run's end
+EXIT_DIVERGED = 4  # the agent's estimates became non-finite (an event in its telemetry says when)
 ORPHAN_GRACE_S = 30.0  # wall seconds an agent keeps running after its coordinator disappeared
 
 
@@ -138,7 +140,12 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                 link = FaultyTransport(
                     transport, faults, loop, lambda: plan.sim_time(time.time()), fault_seed(opts.seed, faults),
                     events=lambda e: telemetry.write({"k": "event", "what": "fault", **e}), time_scale=1 / plan.speed)
-            await run_agent(core, link, plan, run=opts.run, telemetry=telemetry, clock=SystemClock(), stop=stop)
+            shell = AgentShell(core, run=opts.run, record=telemetry.write,
+                               reject_log=RejectLog(opts.agent_id, time.monotonic))
+            await run_agent(shell, link, plan, telemetry=telemetry, clock=SystemClock(), stop=stop)
+            if shell.diverged:
+                _log.error("%s: diverged (non-finite estimates); stopped at t = %g", opts.agent_id, shell.last_t)
+                return EXIT_DIVERGED
             if stop.is_set():
                 telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early"})
                 return EXIT_STOPPED_EARLY

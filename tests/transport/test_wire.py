@@ -13,7 +13,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from lftrack.transport import errors
-from lftrack.transport.wire import FIELD_NAMES, REJECT_REASONS, Message, WireError, check_envelope, decode, encode
+from lftrack.transport.wire import REJECT_REASONS, Message, WireError, check_envelope, decode, encode
+
+# field names as algorithms declare them (the wire only checks their form)
+NAMES = ["x0", "v0", "u0", "x0_hat", "v0_hat", "u0_hat", "x", "v", "x0_relay", "t_relay"]
 
 
 def make(**overrides: Any) -> Message:
@@ -79,7 +82,7 @@ def test_message_copies_and_freezes_its_fields() -> None:
         ({"seq": 2**64}, "seq"),
         ({"stamp": math.inf}, "finite"),
         ({"fields": {}}, "at least one"),
-        ({"fields": {"y": [1.0]}}, "unknown"),
+        ({"fields": {"Y-1": [1.0]}}, "unknown"),
         ({"fields": {"x": [1.0], "x0": [1.0, 2.0]}}, "same dim"),
         ({"fields": {"x": [[1.0]]}}, "vector"),
         ({"fields": {"x": [1.0] * 4}}, "vector"),
@@ -121,7 +124,7 @@ NAN = struct.pack("<d", math.nan)
         (msgpack.packb(raw(f={"x": b"\x00" * 32})), "dim"),
         (msgpack.packb(raw(f={"x": b"\x00" * 8, "x0": b"\x00" * 16})), "dim"),
         (msgpack.packb(raw(f={"x": b"\x00" * 16, "x0": b"\x00" * 8, "u0": b""})), "dim"),
-        (msgpack.packb(raw(f={"y": b"\x00" * 8})), "unknown_field"),
+        (msgpack.packb(raw(f={"Y-1": b"\x00" * 8})), "unknown_field"),
         (msgpack.packb(raw(z=1)), "unknown_field"),
     ],
 )
@@ -168,7 +171,7 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 @st.composite
 def messages(draw: st.DrawFn) -> Message:
     dim = draw(st.integers(1, 3))
-    names = draw(st.lists(st.sampled_from(sorted(FIELD_NAMES)), min_size=1, max_size=7, unique=True))
+    names = draw(st.lists(st.sampled_from(NAMES), min_size=1, max_size=7, unique=True))
     fields = {name: draw(st.lists(finite, min_size=dim, max_size=dim)) for name in names}
     run = draw(st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True))
     return Message(run, draw(ids), draw(ids), draw(st.integers(0, 2**64 - 1)), draw(finite), fields)
