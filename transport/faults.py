@@ -86,7 +86,7 @@ class FaultyTransport:
     """A :class:`~lftrack.transport.base.Transport` that applies ``model`` to what ``inner`` publishes on data keys.
 
     Data keys are ``lftrack/<run>/<src>/<dst>``; liveliness and other keys pass through untouched.
-    ``statistics()`` is the inner transport's (the protocol); :meth:`fault_statistics` counts the faults.
+    ``statistics()`` counts what was offered to the faulty links; :meth:`fault_statistics` counts the faults.
     Give several transports the same ``injector`` to share link state and counters (e.g. across an
     agent's restart, or for run-wide totals); otherwise one is made from ``model``, ``seed`` and ``events``.
     """
@@ -100,6 +100,8 @@ class FaultyTransport:
         self.injector = injector or FaultInjector(model, seed=seed, clock=clock, events=events)
         self._scale = time_scale
         self._keys: dict[str, _KeyInfo] = {}
+        self._closed = False
+        self._published = self._bytes_out = 0
 
     def __repr__(self) -> str:
         return f"<FaultyTransport over {self.inner!r}>"
@@ -118,10 +120,16 @@ class FaultyTransport:
 
     def publish(self, key: str, payload: bytes) -> None:
         """Publish ``payload`` on ``key`` after the link's faults: maybe never, late, or twice."""
+        if self._closed:
+            raise ClosedTransportError(f"{self!r} is closed")
         info = self._info(key)
         if info.link is None:
-            self.inner.publish(key, payload)
+            self.inner.publish(key, payload)  # validates the key
+            self._published += 1
+            self._bytes_out += len(payload)
             return
+        self._published += 1
+        self._bytes_out += len(payload)
         if info.clean:
             self.injector.pass_clean()
             self.inner.publish(key, payload)
@@ -155,8 +163,10 @@ class FaultyTransport:
         self.inner.watch_tokens(key_expr, handler)
 
     def statistics(self) -> TransportStatistics:
-        """The inner transport's counters (what really went onto the network)."""
-        return self.inner.statistics()
+        """``publish()`` calls accepted here (whatever the faults then did to them); deliveries of the inner
+        transport. What the faults did is in :meth:`fault_statistics`."""
+        inner = self.inner.statistics()
+        return inner._replace(published=self._published, bytes_out=self._bytes_out)
 
     def fault_statistics(self) -> FaultStatistics:
         """Counters of the injected faults (run-wide when the injector is shared)."""
@@ -168,6 +178,7 @@ class FaultyTransport:
 
     def close(self) -> None:
         """Close the inner transport; messages still in flight from it are dropped and counted."""
+        self._closed = True
         self.inner.close()
 
 

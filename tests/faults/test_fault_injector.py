@@ -154,7 +154,8 @@ def test_faulty_transport_delays_on_the_scheduler_and_passes_non_data_keys() -> 
     assert got == [(0.0, "lftrack/r/control/start"), (0.5, data_key("r", "f3", "f1"))]
     assert tokens == [(alive_key("r", "leader"), True)]
     assert sender.fault_statistics().lost == 1 and cut.fault_statistics().partitioned == 1
-    assert sender.statistics().published == 1  # the inner transport's counters: what reached the network
+    # statistics() counts what was offered (the Transport contract); the inner transport saw what got through
+    assert sender.statistics().published == 2 and sender.inner.statistics().published == 1
 
 
 def test_messages_in_flight_from_a_closed_sender_are_dropped_and_counted() -> None:

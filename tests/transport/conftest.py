@@ -7,14 +7,16 @@ from collections.abc import AsyncIterator
 
 import pytest
 import pytest_asyncio
-from transport_testkit import MemoryNetwork, Network, ZenohNetwork
+from transport_testkit import FaultyNetwork, MemoryNetwork, Network, ZenohNetwork
+
+_NETWORKS = {"memory": MemoryNetwork, "faulty": FaultyNetwork, "zenoh": ZenohNetwork}
 
 
-@pytest_asyncio.fixture(params=["memory", "zenoh"])
+@pytest_asyncio.fixture(params=list(_NETWORKS))
 async def network(request: pytest.FixtureRequest) -> AsyncIterator[Network]:
     """A :class:`Network` of the requested kind on the running loop."""
     loop = asyncio.get_running_loop()
-    net: Network = MemoryNetwork(loop) if request.param == "memory" else ZenohNetwork(loop)
+    net: Network = _NETWORKS[request.param](loop)
     try:
         yield net
     finally:

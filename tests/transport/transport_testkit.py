@@ -14,7 +14,7 @@ from typing import Any, Protocol
 from lftrack.transport.base import Transport
 from lftrack.transport.memory import MemoryBus
 
-__all__ = ["MemoryNetwork", "Network", "Recorder", "ZenohNetwork"]
+__all__ = ["FaultyNetwork", "MemoryNetwork", "Network", "Recorder", "ZenohNetwork"]
 
 
 class Network(Protocol):
@@ -36,6 +36,33 @@ class MemoryNetwork:
 
     def open(self) -> Transport:
         transport = self._bus.connect(f"t{len(self._opened)}")
+        self._opened.append(transport)
+        return transport
+
+    def close_all(self) -> None:
+        for transport in self._opened:
+            transport.close()
+
+
+class FaultyNetwork:
+    """Memory transports behind :class:`FaultyTransport` with a 2 ms delay on every data link (no loss): a
+    fault layer must keep the contract, only later."""
+
+    kind = "faulty"
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        from lftrack.transport.faults import Constant, FaultModel, LinkFaults
+
+        self._loop = loop
+        self._bus = MemoryBus(loop)
+        self._model = FaultModel(default=LinkFaults(delay=Constant(0.002)))
+        self._opened: list[Transport] = []
+
+    def open(self) -> Transport:
+        from lftrack.transport.faults import FaultyTransport
+
+        transport = FaultyTransport(self._bus.connect(f"t{len(self._opened)}"), self._model, self._loop,
+                                    self._loop.time, seed=len(self._opened))
         self._opened.append(transport)
         return transport
 
