@@ -74,7 +74,6 @@ async def run_agent(shell: AgentShell, transport: Transport, plan: TickPlan, *, 
                                                                             plan.sim_time(clock.wall())))
     rng = np.random.default_rng(plan.seed)
     period = plan.period_wall
-    t = 0.0
     k = max(0, math.ceil((clock.wall() - plan.t0) / period))  # a (re)start joins at the current slot
     try:
         while not stop.is_set():
@@ -93,6 +92,6 @@ async def run_agent(shell: AgentShell, transport: Transport, plan: TickPlan, *, 
             shell.missed(skipped)
             k += 1 + skipped
     finally:
-        telemetry.write(shell.stats_record(t))
+        telemetry.write(shell.stats_record())  # stamped with the last tick, as in virtual time
         telemetry.flush()
     return shell.statistics()

@@ -1,0 +1,53 @@
+"""A follower's tick is the reference simulator's Euler step: same state, same neighbour values -> the same
+next state (to 1e-12), for every built-in algorithm, on a graph with several leader links and tau_i."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lftrack.agents.core import graph as graphs
+from lftrack.agents.core.algorithms import ALGORITHMS
+from lftrack.agents.core.leader import LeaderModel
+from lftrack.agents.core.params import Params
+from lftrack.agents.core.profiles import Sine
+from lftrack.agents.core.reference import Problem, derivatives, laplacian_operator
+from lftrack.agents.runtime.agent import FollowerCore
+from lftrack.transport.wire import Message
+
+RUN = "step"
+DT = 1e-3
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+@pytest.mark.parametrize("dim", [1, 2])
+def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> None:
+    alg = ALGORITHMS[name]
+    rng = np.random.default_rng(11)
+    n = 6
+    graph = graphs.from_edges(n, [(0, 1, 1.0), (1, 2, 0.5), (2, 3, 2.0), (3, 4, 1.0), (4, 5, 1.5), (5, 0, 1.0),
+                                  (1, 4, 0.7)], [1.0, 0.0, 0.4, 0.0, 0.0, 2.0])
+    params = Params(k1=1.3, k2=1.7, l=0.8, c=0.6, tau=rng.uniform(0.5, 2.0, n), d0=0.2)
+    leader = LeaderModel.build(alg.order, [Sine(1.0, 0.1)] * dim, rng.normal(size=dim), rng.normal(size=dim))
+    problem = Problem(graph, alg, params, leader, rng.normal(size=(n, dim)), rng.normal(size=(n, dim)))
+    y = problem.initial_state()
+    y["f"] = {k: rng.normal(size=v.shape) if k != "d" else rng.uniform(0, 2, v.shape) for k, v in y["f"].items()}
+    y["l"] = {k: rng.normal(size=v.shape) for k, v in y["l"].items()}
+    t0 = 3.7
+    u0 = leader.u0(t0)
+    p = problem.vector_params()
+    dy, obs, u, view = derivatives(problem, laplacian_operator(graph), graph.b.reshape(-1, 1), p, u0, y)
+    for i, fid in enumerate(graph.ids):
+        nbrs = {graph.ids[j]: w for j, w in graph.neighbours(i).items()}
+        core = FollowerCore(RUN, fid, alg, params.for_follower(i), graph.b[i], nbrs, np.zeros(dim), np.zeros(dim))
+        core.state = {k: v[i].copy() for k, v in y["f"].items()}
+        for j, w in graph.neighbours(i).items():
+            core.on_message(Message(RUN, graph.ids[j], fid, 0, t0, {q: obs[q][j] for q in alg.shared}), t0)
+        if graph.b[i] > 0:
+            core.on_message(Message(RUN, "leader", fid, 0, t0, {q: view[q] for q in alg.leader_fields}), t0)
+        core.tick(t0)
+        np.testing.assert_allclose(core.telemetry()["u"], u[i], rtol=0, atol=1e-12)
+        core.tick(t0 + DT)
+        for k, v in y["f"].items():
+            np.testing.assert_allclose(core.state[k], v[i] + DT * dy["f"][k][i], rtol=0, atol=1e-12,
+                                       err_msg=f"{name}: {fid}.{k}")
