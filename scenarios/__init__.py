@@ -1,5 +1,6 @@
 """Shipped scenario files and the loader that validates them."""
 
+from lftrack.scenarios._spec import scenario_spec
 from lftrack.scenarios.loader import (
            RuntimeSettings,
            Scenario,
@@ -12,4 +13,4 @@ from lftrack.scenarios.loader import (
 )
 
 __all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "parse", "resolve",
-           "shipped"]
+           "scenario_spec", "shipped"]

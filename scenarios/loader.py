@@ -7,6 +7,7 @@ settings of the reference simulator, the agent runtime and the network. See ``pa
 
 from __future__ import annotations
 
+import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,11 +101,15 @@ def resolve(name_or_path: str | Path) -> Path:
 
 
 def load(name_or_path: str | Path) -> Scenario:
+    """A scenario from a TOML file (or a ``.json`` file holding the same table), or a shipped name."""
     path = resolve(name_or_path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(str(path), "<syntax>", f"not valid TOML: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ScenarioError(str(path), "<syntax>", f"not valid JSON: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(str(path), "<file>", f"cannot read: {exc}") from None
     return parse(data, str(path))
