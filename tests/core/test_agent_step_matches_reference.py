@@ -41,7 +41,7 @@ def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> N
         nbrs = {graph.ids[j]: w for j, w in graph.neighbours(i).items()}
         core = FollowerCore(RUN, fid, alg, params.for_follower(i), graph.b[i], nbrs, np.zeros(dim), np.zeros(dim))
         core.state = {k: v[i].copy() for k, v in y["f"].items()}
-        for j, w in graph.neighbours(i).items():
+        for j in graph.neighbours(i):
             core.on_message(Message(RUN, graph.ids[j], fid, 0, t0, {q: obs[q][j] for q in alg.shared}), t0)
         if graph.b[i] > 0:
             core.on_message(Message(RUN, "leader", fid, 0, t0, {q: view[q] for q in alg.leader_fields}), t0)

@@ -42,7 +42,7 @@ def test_the_builtins_are_found_in_their_modules() -> None:
 
 
 def test_unknown_names_list_the_choices() -> None:
-    with pytest.raises(AlgorithmError, match="expected one of .*first-order.*'package.module:NAME'"):
+    with pytest.raises(AlgorithmError, match=r"expected one of .*first-order.*'package\.module:NAME'"):
         get_algorithm("fourth-order")
 
 
@@ -89,7 +89,7 @@ def test_a_scenario_names_a_plugin_and_sets_its_parameters(monkeypatch: pytest.M
     text = (EXAMPLES / "pi-consensus.toml").read_text()
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace("ki = 0.5", "kj = 0.5"))
-    with pytest.raises(scenarios.ScenarioError, match="params.kj: unknown key; allowed here: .*'ki'"):
+    with pytest.raises(scenarios.ScenarioError, match=r"params\.kj: unknown key; allowed here: .*'ki'"):
         scenarios.load(bad)
 
 

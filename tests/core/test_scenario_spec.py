@@ -46,5 +46,5 @@ def test_a_scenario_changed_in_python_round_trips(tmp_path: Path) -> None:
 def test_a_broken_json_scenario_names_the_file(tmp_path: Path) -> None:
     path = tmp_path / "bad.json"
     path.write_text("{not json")
-    with pytest.raises(scenarios.ScenarioError, match="bad.json: <syntax>: not valid JSON"):
+    with pytest.raises(scenarios.ScenarioError, match=r"bad\.json: <syntax>: not valid JSON"):
         scenarios.load(path)
