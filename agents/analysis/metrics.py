@@ -5,6 +5,10 @@ The quantities follow the paper's Section 5 discussion: position tracking ``|x_i
 errors ``|x0_hat_i - x0|`` (``postion-filter-first``), ``|u0_hat_i - u0|`` (``u0-estimation-first``,
 ``u0-estimation-second``), ``|v0_hat_i - v0|`` (``v0-estimation``) and ``|v_hat_i - v_i|``
 (``vi-estimation``). Norms are Euclidean over ``dim``; NaN (no data yet) propagates.
+
+Steady-state values are judged over one tail window, :data:`TAIL_WINDOW_S` seconds before the last
+sample (:func:`tail_mask`). It is clipped to the run: a run shorter than the window is judged over its
+whole length, while ``tail_window`` in the metrics still reports the nominal window.
 """
 
 from __future__ import annotations
@@ -30,12 +34,18 @@ from ._common import (
 
 __all__ = [
     "QUANTITIES",
+    "TAIL_WINDOW_S",
     "compute_metrics",
     "deviation_from_ideal",
     "error_signals",
     "settling_time",
+    "tail_mask",
+    "tail_per_follower",
     "write_metrics",
 ]
+
+TAIL_WINDOW_S: float = 20.0
+"""The steady-state window, simulated seconds before the end: every tail max, d growth and tracking check."""
 
 QUANTITIES: tuple[tuple[str, str, str], ...] = (
     ("tracking", "x", "x0"),
@@ -105,6 +115,36 @@ def settling_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | N
     return float(t[0] if above.size == 0 else t[above[-1] + 1])
 
 
+def tail_mask(t: np.ndarray, tail: float = TAIL_WINDOW_S) -> np.ndarray:
+    """``(T,)`` bool: the samples of the tail window ``[max(t[0], t[-1] - tail), t[-1]]`` (clipped to the run)."""
+    t = _check_time(t)
+    if not tail >= 0:
+        raise ValueError(f"the tail window must be >= 0 seconds, got {tail!r}")
+    return t >= t[-1] - tail
+
+
+def tail_per_follower(t: np.ndarray, err: np.ndarray,
+                      tail: float = TAIL_WINDOW_S) -> tuple[list[float], list[float]]:
+    """Per follower over the tail window: the max of ``err`` (NaN ignored) and the fraction of finite samples.
+
+    Parameters
+    ----------
+    t : (T,) non-decreasing times.
+    err : (T, N) error norms, NaN where a follower had no data.
+    tail : window length in seconds (see :func:`tail_mask`).
+
+    Returns
+    -------
+    ``(tail_max, coverage)``, each of length ``N``: ``tail_max[i]`` is NaN when follower ``i`` has no
+    finite sample in the window; ``coverage[i] == 1.0`` exactly when every sample there is finite.
+    """
+    e = np.asarray(err, dtype=float)
+    if e.ndim != 2 or e.shape[0] != np.size(t):
+        raise TimeseriesError(f"err must have shape (T={np.size(t)}, N), got {e.shape}")
+    window = e[tail_mask(t, tail)]
+    return [nanmax(col) for col in window.T], [float(np.isfinite(col).mean()) for col in window.T]
+
+
 def _threshold_key(th: float) -> str:
     return f"{th:g}"
 
@@ -114,12 +154,14 @@ def compute_metrics(
     meta: Mapping[str, Any],
     *,
     thresholds: Sequence[float] = (0.2, 0.05, 0.01),
-    tail: float = 20.0,
+    tail: float = TAIL_WINDOW_S,
 ) -> dict[str, Any]:
     """JSON-ready metrics of one run.
 
     Per quantity of :func:`error_signals`: ``settling_time`` (by threshold, keys like ``"0.05"``),
-    ``tail_max`` (max over followers and ``t >= t_end - tail``), ``tail_window`` and ``final_max``.
+    ``tail_max`` (max over followers and ``t >= t_end - tail``, see :func:`tail_mask`), ``tail_window``,
+    ``final_max``, and per follower id (:func:`tail_per_follower`) ``tail_max_per_follower`` and
+    ``tail_coverage_per_follower`` (the fraction of finite samples in the window).
     With an adaptive gain ``d`` (``adaptive-gain``): ``d.final`` per follower (max over dim),
     ``d.max`` and ``d.growth_last_tail`` = ``d(t_end) - d(t_end - tail)`` per follower. Also the run
     description (``algorithm``, ``order``, ``params``, ``duration``, ``dt``, ``method``, ...).
@@ -127,16 +169,20 @@ def compute_metrics(
     """
     t = _check_time(time_array(ts))
     t_end = float(t[-1])
-    in_tail = t >= t_end - tail
+    in_tail = tail_mask(t, tail)
     out: dict[str, Any] = {}
     n_followers = 0
     for name, err in error_signals(ts).items():
         n_followers = err.shape[1]
+        ids = follower_ids(meta, n_followers)
+        per_max, coverage = tail_per_follower(t, err, tail)
         out[name] = {
             "settling_time": {_threshold_key(th): settling_time(t, err, th) for th in thresholds},
             "tail_max": nanmax(err[in_tail]),
             "tail_window": float(tail),
             "final_max": nanmax(err[-1]),
+            "tail_max_per_follower": dict(zip(ids, per_max, strict=True)),
+            "tail_coverage_per_follower": dict(zip(ids, coverage, strict=True)),
         }
     if "d" in ts:
         d = follower_array(ts, "d")

@@ -13,10 +13,12 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from lftrack.agents.analysis import (
+    TAIL_WINDOW_S,
     TimeseriesError,
     compute_metrics,
     error_signals,
     settling_time,
+    tail_per_follower,
     write_metrics,
 )
 
@@ -135,6 +137,28 @@ def test_compute_metrics(run_factory: RunFactory) -> None:
     assert (m["duration"], m["dt"], m["method"], m["algorithm"]) == (20.0, dt, "rk4", "yan-fang")
     assert m["params"] == meta["params"]
     json.dumps(m)  # JSON-ready (NaN aside)
+
+
+def test_tail_per_follower_is_euclidean_and_clipped_to_the_run() -> None:
+    """dim 2: an offset (0.6 c, 0.8 c) has norm c (max-abs would say 0.8 c); a 4 s run is judged whole."""
+    t = np.linspace(0.0, 4.0, 401)
+    x0 = np.stack([np.sin(t), np.cos(t)], axis=1)
+    c = np.array([0.1, 0.5, 0.2])
+    x = x0[:, None, :] + c[None, :, None] * np.array([0.6, 0.8])
+    x[t < 1.0] += 10.0  # a large start, inside the (clipped) window
+    x[t > 3.99, 2] = np.nan  # f3 misses the last sample
+    ts = {"t": t, "x0": x0, "x": x}
+    m = compute_metrics(ts, {"followers": ["f1", "f2", "f3"]})
+    q = m["tracking"]
+    assert q["tail_window"] == TAIL_WINDOW_S == 20.0  # nominal; the 4 s run is its own tail
+    assert q["tail_max_per_follower"] == pytest.approx(
+        {f"f{i + 1}": math.hypot(10.0 + 0.6 * ci, 10.0 + 0.8 * ci) for i, ci in enumerate(c)})
+    assert q["tail_max"] == pytest.approx(max(q["tail_max_per_follower"].values()))
+    assert q["tail_coverage_per_follower"] == {"f1": 1.0, "f2": 1.0, "f3": pytest.approx(400 / 401)}
+    late, coverage = tail_per_follower(t, error_signals(ts)["tracking"], tail=2.0)
+    assert late == pytest.approx(list(c)) and coverage[:2] == [1.0, 1.0] and coverage[2] < 1.0
+    with pytest.raises(ValueError, match="tail window"):
+        tail_per_follower(t, error_signals(ts)["tracking"], tail=-1.0)
 
 
 def test_compute_metrics_baseline_has_no_gain(run_factory: RunFactory) -> None:
