@@ -86,6 +86,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack import scenarios
+    from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
     from lftrack.agents.rundir import default_out_dir
     from lftrack.agents.sweep import sweep
 
@@ -93,7 +94,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
     table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
     grid = table.grid("tail_error")
-    print("steady tracking error max|x_i - x0| over the last 20 s (rows: delay s, columns: loss)")
+    print(f"steady tracking error max|x_i - x0| over the last {TAIL_WINDOW_S:g} s (rows: delay s, columns: loss)")
     print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
     for d, row in zip(table.delays, grid, strict=True):
         print(f"{d:>12g} " + "".join(f"{v:>9.3f}" for v in row))

@@ -82,22 +82,29 @@ class RunDir:
 
     def write_results(self, ts: Mapping[str, np.ndarray], meta: dict[str, Any], *,
                       ideal: Mapping[str, np.ndarray] | None = None,
+                      metrics: Mapping[str, Any] | None = None,
                       extra_metrics: Mapping[str, Any] | None = None,
                       extra_sections: dict[str, str] | None = None, figures: bool = True) -> dict[str, Any]:
-        """Time series (npz + csv), metrics.json, figures, report.md. Returns the metrics."""
+        """Time series (npz + csv), metrics.json, figures, report.md. Returns the metrics.
+
+        ``metrics`` are the run's metrics when already computed (a distributed run's ``analyse_run``);
+        by default they are computed here (``compute_metrics``, and ``deviation_from_ideal`` with ``ideal``).
+        ``extra_metrics`` join them either way.
+        """
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
-        metrics = metrics_mod.compute_metrics(ts, meta)
-        if ideal is not None:
-            metrics["deviation_from_ideal"] = metrics_mod.deviation_from_ideal(ts, ideal)
-        metrics.update(extra_metrics or {})
-        metrics_mod.write_metrics(self.path / "metrics.json", metrics)
+        if metrics is None:
+            metrics = metrics_mod.compute_metrics(ts, meta)
+            if ideal is not None:
+                metrics["deviation_from_ideal"] = metrics_mod.deviation_from_ideal(ts, ideal)
+        written = {**metrics, **(extra_metrics or {})}
+        metrics_mod.write_metrics(self.path / "metrics.json", written)
         if figures:
             from lftrack.agents.analysis import plots
 
             plots.plot_run(ts, meta, self.path, ideal=ideal)
-        report_mod.write_report(self.path, metrics, meta, extra_sections)
-        return metrics
+        report_mod.write_report(self.path, written, meta, extra_sections)
+        return written
 
     def __enter__(self) -> RunDir:
         return self

@@ -1,15 +1,18 @@
 """``lftrack sweep``: where does a design break? The delay × loss grid in virtual time, in parallel.
 
 Every cell replaces the scenario's network by one constant delay (s) and one Bernoulli loss probability
-on every link, and runs ``seeds`` virtual runs (seeds ``0 .. seeds-1``) in worker processes (spawn). Per run:
+on every link, and runs ``seeds`` virtual runs (seeds ``0 .. seeds-1``) in worker processes (spawn). Each run
+is analysed by :func:`~lftrack.agents.runtime.results.analyse_run`, like every run directory; its row holds:
 
-- ``tail_error``: steady tracking error, max over followers and the last ``tail`` s of ``|x_i - x0|``;
+- ``tail_error``: steady tracking error, max over followers and the tail window
+  (:data:`~lftrack.agents.analysis.metrics.TAIL_WINDOW_S`) of ``|x_i - x0|`` (``metrics["tracking"]["tail_max"]``);
 - ``d_growth``: growth of ``max_i d_i`` over the same window (the discrete-time drift of the adaptive gain);
-- ``diverged``: a non-finite state, estimate or message anywhere (the run is marked, not crashed).
+- ``diverged``: a non-finite state, estimate or message (``RunAnalysis.diverged``; marked, not crashed).
 
 Cells average over seeds; ``ratio_to_ideal`` divides by the same quantity of the ideal graph run with Euler
-at the agents' tick. Writes ``sweep.csv`` (one row per run), ``sweep.json`` (grid, cells, runs, ideal) and
-the heat maps ``heatmap_tail_error.png``, ``heatmap_ratio_to_ideal.png``, ``heatmap_d_growth.png``.
+at the agents' tick (computed once, shared by every run). Writes ``sweep.csv`` (one row per run),
+``sweep.json`` (grid, cells, runs, ideal) and the heat maps ``heatmap_tail_error.png``,
+``heatmap_ratio_to_ideal.png``, ``heatmap_d_growth.png``.
 """
 
 from __future__ import annotations
@@ -25,20 +28,18 @@ from typing import Any
 
 import numpy as np
 
-from lftrack.agents.analysis.metrics import compute_metrics
+from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
 from lftrack.agents.progress import Progress
-from lftrack.agents.runtime.results import ideal_tick, merge_run
+from lftrack.agents.runtime.results import analyse_run, ideal_reference, ideal_summary
 from lftrack.agents.runtime.virtual import simulate_virtual
-from lftrack.agents.simulate import ideal_run
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
 
 __all__ = ["HEATMAPS", "SweepTable", "run_cell", "sweep"]
 
-TAIL = 20.0
-HEATMAPS = {"tail_error": "steady tracking error max|x_i - x0| (last 20 s)",
+HEATMAPS = {"tail_error": f"steady tracking error max|x_i - x0| (last {TAIL_WINDOW_S:g} s)",
             "ratio_to_ideal": "tail error / ideal graph (same tick)",
-            "d_growth": "growth of max d_i (last 20 s)"}
+            "d_growth": f"growth of max d_i (last {TAIL_WINDOW_S:g} s)"}
 _RUN_COLUMNS = ("delay", "loss", "seed", "tail_error", "d_growth", "diverged", "loss_measured", "status")
 
 
@@ -66,8 +67,12 @@ def _fault_model(delay: float, loss: float) -> FaultModel:
     return FaultModel(default=LinkFaults(delay=Constant(delay), loss=Bernoulli(loss)))
 
 
-def run_cell(scenario: Scenario, delay: float, loss: float, seed: int, duration: float) -> dict[str, Any]:
-    """One virtual run of the grid (in a worker process); never raises for a diverging run."""
+def run_cell(scenario: Scenario, delay: float, loss: float, seed: int, duration: float,
+             ideal: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """One virtual run of the grid (in a worker process); never raises for a diverging run.
+
+    ``ideal`` is the ideal run of the same tick (:func:`ideal_reference`), computed here when not given.
+    """
     row: dict[str, Any] = {"delay": delay, "loss": loss, "seed": seed, "tail_error": None, "d_growth": None,
                            "diverged": False, "loss_measured": None, "status": "ok"}
     try:
@@ -77,19 +82,15 @@ def run_cell(scenario: Scenario, delay: float, loss: float, seed: int, duration:
         return {**row, "diverged": True, "status": f"error: {type(exc).__name__}: {exc}"}
     stats = result.fault_statistics
     row["loss_measured"] = stats.lost / stats.offered if stats.offered else None
-    ts = merge_run(scenario, result.records, duration)
-    with np.errstate(all="ignore"):
-        metrics = compute_metrics(ts, {"followers": scenario.graph.ids}, tail=TAIL)
-        tail = ts["t"] >= ts["t"][-1] - TAIL
-        finite = bool(np.all(np.isfinite(ts["x"][tail])) and np.all(np.isfinite(ts["x0"][tail])))
-    events = {r.get("what") for recs in result.records.values() for r in recs if r.get("k") == "event"}
-    non_finite = sum(r.get("rejected", {}).get("non_finite", 0) for recs in result.records.values()
-                     for r in recs if r.get("k") == "stats")
-    tail_error = metrics["tracking"]["tail_max"]
-    if not (finite and math.isfinite(tail_error)) or "diverged" in events or non_finite:  # |x_i - x0| may overflow
+    with np.errstate(all="ignore"):  # |x_i - x0| may overflow: then the run is marked diverged
+        if ideal is None:
+            ideal = ideal_reference(scenario, duration)
+        analysis = analyse_run(scenario, result.records, duration=duration, kind="virtual", ideal=ideal)
+    if analysis.diverged:
         row.update(diverged=True, status="diverged (non-finite values)")
         return row
-    row["tail_error"] = tail_error
+    metrics = analysis.metrics
+    row["tail_error"] = metrics["tracking"]["tail_max"]
     if "d" in metrics:
         row["d_growth"] = max(metrics["d"]["growth_last_tail"])
     return row
@@ -116,15 +117,14 @@ def _cells(runs: list[dict[str, Any]], delays: list[float], losses: list[float],
     return cells
 
 
-def _ideal(scenario: Scenario, duration: float) -> dict[str, Any]:
-    dt = ideal_tick(scenario)
+def _ideal(scenario: Scenario, ts: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The sweep's ideal row, from :func:`ideal_summary` (what every run's ``metrics["ideal"]`` holds)."""
     with np.errstate(all="ignore"):  # the ideal graph may diverge too (an unstable gain): then it says so
-        ts, meta = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
-        m = compute_metrics(ts, meta, tail=TAIL)
-    tail, growth = m["tracking"]["tail_max"], max(m["d"]["growth_last_tail"]) if "d" in m else None
-    finite = bool(np.all(np.isfinite(ts["x"])))
-    return {"dt": dt, "tail_error": tail if finite else None, "d_growth": growth if finite else None,
-            "diverged": not finite}
+        m = ideal_summary(scenario, ts)
+    growth = m["d_growth_last_tail"]
+    ok = not m["diverged"]
+    return {"dt": m["dt"], "tail_error": m["tracking_tail_max"] if ok else None,
+            "d_growth": max(growth) if growth is not None and ok else None, "diverged": m["diverged"]}
 
 
 def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds: int = 1, jobs: int = 1,
@@ -139,17 +139,19 @@ def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds
     duration = float(duration or scenario.duration)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ideal = _ideal(scenario, duration)
+    with np.errstate(all="ignore"):
+        ideal_ts = ideal_reference(scenario, duration)
+    ideal = _ideal(scenario, ideal_ts)
     tasks = [(d, p, s) for d in delays for p in losses for s in range(seeds)]
     runs: list[dict[str, Any]] = []
     with Progress(len(tasks), f"sweep {scenario.name}") as bar:
         if jobs == 1:
             for d, p, s in tasks:
-                runs.append(run_cell(scenario, d, p, s, duration))
+                runs.append(run_cell(scenario, d, p, s, duration, ideal_ts))
                 bar.update(len(runs))
         else:
             with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = [pool.submit(run_cell, scenario, d, p, s, duration) for d, p, s in tasks]
+                futures = [pool.submit(run_cell, scenario, d, p, s, duration, ideal_ts) for d, p, s in tasks]
                 for future in as_completed(futures):
                     runs.append(future.result())
                     bar.update(len(runs))
@@ -175,7 +177,7 @@ def _write(table: SweepTable, scenario: Scenario, duration: float, seeds: int) -
         writer = csv.DictWriter(f, fieldnames=_RUN_COLUMNS)
         writer.writeheader()
         writer.writerows(table.runs)
-    summary = {"scenario": scenario.name, "duration": duration, "seeds": seeds, "tail_window": TAIL,
+    summary = {"scenario": scenario.name, "duration": duration, "seeds": seeds, "tail_window": TAIL_WINDOW_S,
                "rate_hz": {a: scenario.runtime.rate_of(a) for a in scenario.agent_ids}, "delays": table.delays,
                "losses": table.losses, "ideal": table.ideal, "cells": table.cells, "runs": table.runs}
     (table.out / "sweep.json").write_text(json.dumps(_finite(summary), indent=2, allow_nan=False, default=str) + "\n")

@@ -1,21 +1,32 @@
 """Turn per-agent telemetry into a run directory: merged time series, ideal overlay, network statistics.
 
-Used by every distributed run (real processes, containers, virtual time), so they all leave the same files.
+Every distributed run (real processes, containers, network namespaces, virtual time) is analysed once, by
+:func:`analyse_run`: the run directory (:func:`write_distributed_run`), the in-memory virtual runs
+(:func:`lftrack.agents.runtime.virtual.summarize`), ``lftrack sweep``, ``lftrack collect --require-tracking``
+and the pytest helpers all read its metrics, so they judge a run over the same tail window
+(:data:`lftrack.agents.analysis.metrics.TAIL_WINDOW_S`) with the same (Euclidean) norms.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from lftrack.agents.analysis.metrics import compute_metrics, deviation_from_ideal
 from lftrack.agents.rundir import RunDir
 from lftrack.agents.runtime.telemetry import merge
 from lftrack.agents.simulate import ideal_run, run_meta
 from lftrack.scenarios import Scenario
 
-__all__ = ["ideal_tick", "merge_run", "network_statistics", "write_distributed_run"]
+__all__ = ["RunAnalysis", "analyse_run", "ideal_reference", "ideal_summary", "ideal_tick", "merge_run",
+           "network_statistics", "write_distributed_run"]
+
+Records = Mapping[str, list[dict[str, Any]]]
+"""Per agent id: its telemetry records (``tick``, ``event`` and ``stats``), as written by the agents."""
 
 
 def ideal_tick(scenario: Scenario) -> float:
@@ -23,8 +34,7 @@ def ideal_tick(scenario: Scenario) -> float:
     return 1.0 / min(scenario.runtime.rate_of(f) for f in scenario.graph.ids)
 
 
-def merge_run(scenario: Scenario, records: Mapping[str, list[dict[str, Any]]],
-              duration: float) -> dict[str, np.ndarray]:
+def merge_run(scenario: Scenario, records: Records, duration: float) -> dict[str, np.ndarray]:
     """The one merge of every distributed run: the scenario's record grid, ends held for two ticks."""
     grid = np.round(np.arange(0.0, duration + 1e-9, scenario.simulation.record_dt), 9)
     return merge(records, scenario.graph.ids, grid, hold=2.0 * ideal_tick(scenario))
@@ -50,8 +60,7 @@ def _summed_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
     return total
 
 
-def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mapping[str, float],
-                       speed: float) -> dict[str, Any]:
+def network_statistics(records: Records, rates: Mapping[str, float], speed: float) -> dict[str, Any]:
     """Messages per link, rejections by reason, message age at use, tick period achieved and missed ticks."""
     agents: dict[str, Any] = {}
     links: dict[str, dict[str, int]] = {}
@@ -92,24 +101,95 @@ def network_statistics(records: Mapping[str, list[dict[str, Any]]], rates: Mappi
     return {"agents": agents, "links": dict(sorted(links.items())), "message_age_s": _quantiles(ages)}
 
 
-def write_distributed_run(run: RunDir, scenario: Scenario, records: Mapping[str, list[dict[str, Any]]], *,
-                          kind: str, duration: float, speed: float | None = None,
-                          extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Merge telemetry, run the ideal reference of the same tick, write everything. Returns the metrics."""
+def ideal_reference(scenario: Scenario, duration: float) -> dict[str, np.ndarray]:
+    """The ideal graph of the same tick over ``duration``: Euler at :func:`ideal_tick`, on the record grid."""
+    ts, _ = ideal_run(scenario, dt=ideal_tick(scenario), method="euler", duration=duration,
+                      label="ideal (same tick)")
+    return ts
+
+
+def ideal_summary(scenario: Scenario, ideal: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """``metrics["ideal"]``: how the ideal run of the same tick itself does, over the same tail window.
+
+    ``dt`` and ``method`` of the ideal run, its ``tracking_tail_max``, its ``d_growth_last_tail`` (per
+    follower, ``None`` without an adaptive gain) and ``diverged`` (a non-finite position anywhere).
+    """
     dt = ideal_tick(scenario)
-    ts = merge_run(scenario, records, duration)
-    ideal, _ = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
+    m = compute_metrics(ideal, {"followers": scenario.graph.ids, "dt": dt})
+    return {"dt": dt, "method": "euler", "tracking_tail_max": m["tracking"]["tail_max"],
+            "d_growth_last_tail": m.get("d", {}).get("growth_last_tail"),
+            "diverged": not bool(np.all(np.isfinite(ideal["x"])))}
+
+
+@dataclass(frozen=True)
+class RunAnalysis:
+    """One distributed run, analysed: what a run directory holds, before anything is written."""
+
+    ts: dict[str, np.ndarray]  # the merged time series on the scenario's record grid
+    ideal: dict[str, np.ndarray]  # the ideal graph of the same tick (ideal_reference)
+    meta: dict[str, Any]  # the run description (run_meta), as saved with the time series
+    metrics: dict[str, Any]  # compute_metrics + deviation_from_ideal, network and ideal (see analyse_run)
+
+    @property
+    def diverged(self) -> bool:
+        """The run left the doubles: ``|x_i - x0|`` not finite (or no data) somewhere in the tail window, an
+        agent's ``diverged`` event, or a message rejected as non-finite. What ``lftrack sweep`` marks."""
+        tracking = self.metrics.get("tracking")
+        if tracking is None or not math.isfinite(tracking["tail_max"]) or any(
+                c != 1.0 for c in tracking["tail_coverage_per_follower"].values()):
+            return True
+        agents = self.metrics["network"]["agents"].values()
+        return (any(e.get("what") == "diverged" for a in agents for e in a["events"])
+                or any(a["rejected"].get("non_finite", 0) for a in agents))
+
+
+def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: str, speed: float | None = None,
+                ideal: Mapping[str, np.ndarray] | None = None,
+                ts: Mapping[str, np.ndarray] | None = None) -> RunAnalysis:
+    """The one analysis of a distributed run.
+
+    Parameters
+    ----------
+    scenario : the scenario the agents ran.
+    records : per agent id, its telemetry records.
+    duration : simulated seconds of the run.
+    kind : what ran it (``"run"``, ``"virtual"``, ``"collect"``, ``"netns"``), recorded in the meta.
+    speed : simulated seconds per wall second (default: the scenario's), for the tick periods.
+    ideal : the ideal run of the same tick (:func:`ideal_reference`); pass one to reuse it across runs.
+    ts : an already merged time series (default: ``records`` merged by :func:`merge_run`).
+
+    Returns
+    -------
+    A :class:`RunAnalysis`. Its ``metrics`` are :func:`~lftrack.agents.analysis.metrics.compute_metrics`
+    (tail window :data:`~lftrack.agents.analysis.metrics.TAIL_WINDOW_S`, Euclidean norms, settling times,
+    ``tracking.tail_max_per_follower``), plus ``deviation_from_ideal``, ``network``
+    (:func:`network_statistics`) and ``ideal`` (:func:`ideal_summary`).
+    """
+    dt = ideal_tick(scenario)
+    merged = dict(ts) if ts is not None else merge_run(scenario, records, duration)
+    reference = dict(ideal) if ideal is not None else ideal_reference(scenario, duration)
     meta = run_meta(scenario, dt=dt, method=f"agents @ {1 / dt:g} Hz", duration=duration, kind=kind)
+    metrics = compute_metrics(merged, meta)
+    metrics["deviation_from_ideal"] = deviation_from_ideal(merged, reference)
     rates = {a: scenario.runtime.rate_of(a) for a in records}
-    net = network_statistics(records, rates, speed or scenario.runtime.speed)
-    extra_metrics = {"network": net, "ideal": {"dt": dt, "method": "euler"}, **(extra or {})}
+    metrics["network"] = network_statistics(records, rates, speed or scenario.runtime.speed)
+    metrics["ideal"] = ideal_summary(scenario, reference)
+    return RunAnalysis(merged, reference, meta, metrics)
+
+
+def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, kind: str, duration: float,
+                          speed: float | None = None, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Analyse the run (:func:`analyse_run`) and write everything; ``extra`` joins the metrics. Returns them."""
+    analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed)
+    net, dt = analysis.metrics["network"], analysis.metrics["ideal"]["dt"]
     lines = [f"- {name}: {a['ticks']} ticks, missed {a['missed_ticks']}, on time "
              f"{(a['on_time_fraction'] or 0) * 100:.1f}%, message age p50/p95 "
              f"{_fmt(a['message_age_s']['p50'])}/{_fmt(a['message_age_s']['p95'])} s, rejected {a['rejected']}"
              for name, a in net["agents"].items()]
     sections = {"Network": "\n".join(lines),
                 "Ideal overlay": f"Dashed grey: the ideal graph with Euler at dt = {dt:g} s (the agents' tick)."}
-    return run.write_results(ts, meta, ideal=ideal, extra_metrics=extra_metrics, extra_sections=sections)
+    return run.write_results(analysis.ts, analysis.meta, ideal=analysis.ideal, metrics=analysis.metrics,
+                             extra_metrics=extra, extra_sections=sections)
 
 
 def _fmt(value: float | None) -> str:

@@ -24,14 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from lftrack.agents.analysis.metrics import compute_metrics, deviation_from_ideal
 from lftrack.agents.progress import Progress
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
 from lftrack.agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
 from lftrack.agents.runtime.agent import cores_for
-from lftrack.agents.runtime.results import ideal_tick, merge_run, network_statistics, write_distributed_run
+from lftrack.agents.runtime.results import analyse_run, write_distributed_run
 from lftrack.agents.runtime.telemetry import TelemetryWriter
-from lftrack.agents.simulate import ideal_run, run_meta
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition, fault_seed
 from lftrack.transport.memory import MemoryBus
@@ -146,20 +144,9 @@ def summarize(scenario: Scenario, records: dict[str, list[dict[str, Any]]], *, d
               ideal: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The time series and the metrics a run directory would hold, without writing files (tests, sweeps).
 
-    Same merge, ideal run of the same tick and metrics as :func:`write_distributed_run`; ``metrics["ideal"]``
-    also holds the ideal run's own ``tracking_tail_max`` and ``d_growth_last_tail``. Pass ``ideal`` (the
-    ideal time series) to reuse one across runs.
+    The analysis of :func:`write_distributed_run` (:func:`~lftrack.agents.runtime.results.analyse_run`,
+    ``kind = "virtual"``); ``metrics["ideal"]`` holds the ideal run's own ``tracking_tail_max`` and
+    ``d_growth_last_tail``. Pass ``ideal`` (the ideal time series) to reuse one across runs.
     """
-    ts = merge_run(scenario, records, duration)
-    dt = ideal_tick(scenario)
-    if ideal is None:
-        ideal, _ = ideal_run(scenario, dt=dt, method="euler", duration=duration, label="ideal (same tick)")
-    meta = run_meta(scenario, dt=dt, method=f"agents @ {1 / dt:g} Hz", duration=duration, kind="virtual")
-    metrics = compute_metrics(ts, meta)
-    metrics["deviation_from_ideal"] = deviation_from_ideal(ts, ideal)
-    rates = {a: scenario.runtime.rate_of(a) for a in records}
-    metrics["network"] = network_statistics(records, rates, scenario.runtime.speed)
-    ideal_metrics = compute_metrics(ideal, meta)
-    metrics["ideal"] = {"dt": dt, "method": "euler", "tracking_tail_max": ideal_metrics["tracking"]["tail_max"],
-                        "d_growth_last_tail": ideal_metrics.get("d", {}).get("growth_last_tail")}
-    return ts, metrics
+    analysis = analyse_run(scenario, records, duration=duration, kind="virtual", ideal=ideal)
+    return analysis.ts, analysis.metrics

@@ -15,6 +15,7 @@ point) gives the fixture ``lftrack_run``, a wrapper around :func:`run`::
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from lftrack.agents.analysis.metrics import error_signals, tail_per_follower
 from lftrack.agents.analysis.timeseries_io import load_npz
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.runtime.virtual import simulate_virtual, summarize
@@ -115,7 +117,7 @@ def tracking_error(result: RunResult, followers: Sequence[str] | None = None) ->
     ``followers`` selects columns (ids like ``"f3"``), e.g. to leave out one that crashed for good.
     """
     ts = result.timeseries
-    err = np.linalg.norm(ts["x"] - ts["x0"][:, None, :], axis=2)
+    err = error_signals({k: ts[k] for k in ("t", "x", "x0")})["tracking"]  # the norm of metrics.json
     if followers is not None:
         ids = result.scenario.graph.ids
         err = err[:, [ids.index(f) for f in followers]]
@@ -128,30 +130,43 @@ def window_error(result: RunResult, start: float, end: float) -> np.ndarray:
     return err[(t >= start) & (t < end)].max(axis=0)
 
 
-def tail_error(result: RunResult, tail: float = 20.0, followers: Sequence[str] | None = None) -> float:
-    """Steady tracking error: max over followers of ``|x_i - x0|`` over the last ``tail`` s.
+def tail_error(result: RunResult, tail: float | None = None, followers: Sequence[str] | None = None) -> float:
+    """Steady tracking error: max over followers of ``|x_i - x0|`` over the tail window.
 
+    By default the window of the run's metrics (``metrics["tracking"]["tail_max_per_follower"]``); give
+    ``tail`` (seconds) for another, computed the same way (:func:`~lftrack.agents.analysis.tail_per_follower`).
     ``inf`` if any value is not finite (a diverged follower, or one without data: crashed and not restarted,
     or the leader gone, so no ``x0``); pick ``followers`` to leave some out.
     """
-    t, err = tracking_error(result, followers)
-    err = err[t >= t[-1] - tail]
-    return float(err.max()) if np.all(np.isfinite(err)) else float("inf")
+    if tail is None:
+        tracking = result.metrics["tracking"]
+        per, coverage = tracking["tail_max_per_follower"], tracking["tail_coverage_per_follower"]
+    else:
+        t, err = tracking_error(result)
+        maxima, covered = tail_per_follower(t, err, tail)
+        ids = result.scenario.graph.ids
+        per, coverage = dict(zip(ids, maxima, strict=True)), dict(zip(ids, covered, strict=True))
+    names = list(per) if followers is None else list(followers)
+    unknown = sorted(set(names) - set(per))
+    if unknown:
+        raise ValueError(f"no followers {unknown} in this run; its followers are {list(per)}")
+    if any(coverage[f] != 1.0 or per[f] is None or not math.isfinite(per[f]) for f in names):
+        return float("inf")
+    return float(max(per[f] for f in names))
 
 
 def ratio_to_ideal(result: RunResult) -> float:
-    """:func:`tail_error` over the ideal graph's, run with Euler at the agents' tick (same tail window)."""
-    window = result.metrics["tracking"]["tail_window"]
-    ideal = result.metrics.get("ideal", {}).get("tracking_tail_max")
-    if ideal is None:  # a run directory's metrics do not carry it: run the ideal of the same tick
-        from lftrack.agents.analysis.metrics import compute_metrics
-        from lftrack.agents.runtime.results import ideal_tick
-        from lftrack.agents.simulate import ideal_run
+    """:func:`tail_error` over the ideal graph's, run with Euler at the agents' tick (the metrics' tail window).
 
-        dt, duration = ideal_tick(result.scenario), float(result.timeseries["t"][-1])
-        ts, meta = ideal_run(result.scenario, dt=dt, method="euler", duration=duration)
-        ideal = compute_metrics(ts, meta, tail=window)["tracking"]["tail_max"]
-    return tail_error(result, window) / ideal
+    Both come from the run's metrics (``metrics["ideal"]["tracking_tail_max"]``, written for every distributed
+    run by :func:`~lftrack.agents.runtime.results.analyse_run`).
+    """
+    ideal = result.metrics.get("ideal", {})
+    if "tracking_tail_max" not in ideal:
+        raise ValueError("these metrics carry no ideal tracking tail (metrics['ideal']['tracking_tail_max']); "
+                         "analyse the run with lftrack.agents.runtime.results.analyse_run")
+    tail = ideal["tracking_tail_max"]
+    return tail_error(result) / (math.nan if tail is None else tail)
 
 
 def d_growth(result: RunResult) -> float:
