@@ -19,6 +19,7 @@ import asyncio
 import contextlib
 import itertools
 import logging
+import math
 import shutil
 import time
 from collections.abc import Mapping
@@ -27,8 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import msgpack
-import numpy as np
 
+from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
 from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
 from lftrack.agents.runtime.launch import interruptible
@@ -36,14 +37,14 @@ from lftrack.agents.runtime.process import control_key, encode_start
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.scenarios import Scenario
 
-__all__ = ["CollectOptions", "RejoiningCoordinator", "collect_to_dir", "read_segments", "tracking_errors"]
+__all__ = ["CollectOptions", "RejoiningCoordinator", "collect_to_dir", "read_segments", "tracking_errors",
+           "tracks_within"]
 
 _log = logging.getLogger("lftrack.collect")
 
 #: A telemetry segment starts with the agent's ``start`` event; its packed head, after the map header.
 _START_MARK = b"".join(msgpack.packb(v) for v in ("k", "event", "t", 0.0, "what", "start"))
 SETTLE_S = 15.0  # wall seconds to wait after the end for every agent to stop (and flush its telemetry)
-TAIL_S = 20.0  # simulated seconds at the end over which tracking is judged (the report's tail window)
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class CollectOptions:
     speed: float | None = None  # default: the scenario's
     duration: float | None = None  # default: the scenario's
     presence_timeout: float = 60.0
-    require_tracking: float | None = None  # max |x_i - x0| over the tail for every follower; None: no check
+    require_tracking: float | None = None  # bound on every follower's tail max |x_i - x0|; None: no check
 
 
 class RejoiningCoordinator(Coordinator):
@@ -186,15 +187,21 @@ def _message_gaps(records: Mapping[str, list[dict[str, Any]]]) -> dict[str, dict
     return dict(sorted(gaps.items()))
 
 
-def tracking_errors(run_dir: Path, followers: list[str], tail: float = TAIL_S) -> dict[str, float | None]:
-    """Per follower: max ``|x_i - x0|`` over the last ``tail`` simulated seconds (None: no data there)."""
-    from lftrack.agents.analysis.timeseries_io import load_npz
+def tracking_errors(metrics: Mapping[str, Any]) -> dict[str, float | None]:
+    """Per follower: its tail max of ``|x_i - x0|`` (Euclidean), read from a run's metrics (None: no data there).
 
-    ts, _ = load_npz(run_dir / "timeseries.npz")
-    t = ts["t"]
-    err = np.abs(ts["x"] - ts["x0"][:, None, :]).max(axis=2)[t >= t[-1] - tail]
-    return {f: (None if np.isnan(col).all() else float(np.nanmax(col)))
-            for f, col in zip(followers, err.T, strict=True)}
+    ``metrics`` as returned by :func:`~lftrack.agents.runtime.results.write_distributed_run` or read from
+    ``metrics.json`` (``tracking.tail_max_per_follower``: the tail window of every other tail value).
+    """
+    tracking = metrics.get("tracking")
+    if tracking is None:  # no leader or no follower positions at all
+        return {str(f): None for f in metrics.get("followers", [])}
+    return {f: None if e is None or math.isnan(e) else float(e) for f, e in tracking["tail_max_per_follower"].items()}
+
+
+def tracks_within(errors: Mapping[str, float | None], bound: float | None) -> bool:
+    """``--require-tracking``: every follower has data in the tail window and its error is below ``bound``."""
+    return bound is None or all(e is not None and e < bound for e in errors.values())
 
 
 async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: Any, *, speed: float,
@@ -252,8 +259,8 @@ def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any)
                     "segments": segments, "message_gaps": _message_gaps(records)}
         metrics = write_distributed_run(rundir, scenario, records, kind="collect", duration=duration, speed=speed,
                                         extra={"launcher": launcher})
-    errors = tracking_errors(out, scenario.graph.ids)
+    errors = tracking_errors(metrics)
     metrics["tracking_per_follower"] = errors
-    rundir.write_json("tracking.json", {"tail_s": TAIL_S, "bound": opts.require_tracking, "tail_max": errors})
-    ok = opts.require_tracking is None or all(e is not None and e < opts.require_tracking for e in errors.values())
-    return metrics, ok
+    rundir.write_json("tracking.json", {"tail_s": metrics.get("tracking", {}).get("tail_window", TAIL_WINDOW_S),
+                                        "bound": opts.require_tracking, "tail_max": errors})
+    return metrics, tracks_within(errors, opts.require_tracking)

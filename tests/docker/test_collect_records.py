@@ -1,15 +1,34 @@
-"""``lftrack collect`` bookkeeping: telemetry segments of restarted agents, this run's records, outages."""
+"""``lftrack collect`` bookkeeping: telemetry segments of restarted agents, this run's records, outages,
+and the ``--require-tracking`` check (no Docker needed: the coordination is replaced by a stub)."""
 
 from __future__ import annotations
 
+import json
+import math
+import tomllib
 from pathlib import Path
+from typing import Any
 
 import msgpack
+import numpy as np
 import pytest
 
+from lftrack import scenarios
+from lftrack.agents.analysis.timeseries_io import load_npz
 from lftrack.agents.cli import build_parser
-from lftrack.agents.runtime.collect import _message_gaps, _of_run, _outages, read_segments
+from lftrack.agents.runtime import collect
+from lftrack.agents.runtime.collect import (
+    CollectOptions,
+    _message_gaps,
+    _of_run,
+    _outages,
+    collect_to_dir,
+    read_segments,
+    tracking_errors,
+    tracks_within,
+)
 from lftrack.agents.runtime.telemetry import TelemetryWriter
+from lftrack.scenarios import Scenario
 
 
 def _segment(path: Path, t0: float, ticks: range, *, clean: bool) -> None:
@@ -63,3 +82,61 @@ def test_message_gaps_report_the_longest_silence_per_link() -> None:
 def test_require_tracking_takes_a_bound_or_none(text: str, value: float | None) -> None:
     args = build_parser().parse_args(["collect", "--scenario", "paper-first-order", "--require-tracking", text])
     assert args.require_tracking == value
+
+
+def _planar_scenario() -> Scenario:
+    """The paper's ring in the plane (dim 2), 100 Hz, 25 s: long enough for a 20 s tail window and a start."""
+    data = tomllib.loads(Path(scenarios.shipped()["paper-first-order"]).read_text())
+    data.update(dim=2, duration=25.0)
+    data["leader"]["input"] = [data["leader"]["input"], data["leader"]["input"]]
+    data["initial"]["x"] = [[v, -v] for v in data["initial"]["x"]]
+    data["runtime"]["rate_hz"] = 100.0
+    return scenarios.parse(data, "<planar paper-first-order>")
+
+
+OFFSET = {"f1": 0.1, "f2": 0.2, "f3": 0.3, "f4": 0.4, "f5": 0.5}  # |x_i - x0| in the tail, along (0.6, 0.8)
+
+
+def _planar_telemetry(folder: Path, sc: Scenario, t0: float) -> None:
+    """Ticks at 100 Hz: x0 on a circle; follower i at x0 + OFFSET_i (0.6, 0.8) after t = 3 s, 10 away before."""
+    folder.mkdir()
+    for agent in sc.agent_ids:
+        with TelemetryWriter(folder / f"{agent}.telemetry") as w:
+            w.write({"k": "event", "t": 0.0, "what": "start", "agent": agent, "t0": t0, "duration": 25.0,
+                     "speed": 1.0})
+            for k in range(2501):
+                t = k / 100
+                x0 = np.array([math.cos(0.1 * t), math.sin(0.1 * t)])
+                if agent == "leader":
+                    value = {"x0": x0.tolist()}
+                else:
+                    value = {"x": (x0 + (OFFSET[agent] * np.array([0.6, 0.8]) if t > 3.0 else 10.0)).tolist()}
+                w.write({"k": "tick", "t": t, "late": 0.0, "v": value, "age": {}})
+            w.write({"k": "stats", "t": 25.0, "sent": {}, "received": {}, "rejected": {}})
+
+
+def test_require_tracking_judges_the_euclidean_norm_of_metrics_json(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """dim 2, per follower: max-abs per component says 0.8 c, the Euclidean norm c. With the bound 0.45 between
+    them for f5 (0.4 < 0.45 < 0.5) the check fails, and tracking.json holds exactly metrics.json's values."""
+    sc, t0 = _planar_scenario(), 1000.0
+    _planar_telemetry(tmp_path / "telemetry", sc, t0)
+
+    async def no_zenoh(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        return {"presence_s": 0.0, "events": [], "t0": t0, "start_resent": [], "not_stopped": []}
+
+    monkeypatch.setattr(collect, "_coordinate", no_zenoh)
+    opts = CollectOptions(run="planar", telemetry=tmp_path / "telemetry", out=tmp_path / "run", require_tracking=0.45)
+    metrics, ok = collect_to_dir(sc, opts, zenoh_options=None)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    tracking = json.loads((tmp_path / "run" / "tracking.json").read_text())
+    assert not ok
+    assert tracking["tail_max"] == saved["tracking"]["tail_max_per_follower"] == metrics["tracking_per_follower"]
+    assert tracking["tail_s"] == saved["tracking"]["tail_window"] == 20.0
+    assert tracking_errors(saved) == pytest.approx(OFFSET, abs=1e-9)
+    assert max(tracking["tail_max"].values()) == pytest.approx(saved["tracking"]["tail_max"])
+    assert tracks_within(tracking_errors(saved), 0.55) and not tracks_within(tracking_errors(saved), 0.45)
+    ts, _ = load_npz(tmp_path / "run" / "timeseries.npz")  # what the old max-abs check would have said
+    tail = ts["t"] >= ts["t"][-1] - 20.0
+    max_abs = np.nanmax(np.abs(ts["x"] - ts["x0"][:, None, :]).max(axis=2)[tail], axis=0)
+    assert max_abs == pytest.approx([0.8 * c for c in OFFSET.values()], abs=1e-9)
