@@ -1,15 +1,16 @@
-"""Shipped scenario files and the loader that validates them."""
+"""Shipped scenario files, the loader that validates them, and the ``[network]`` table <-> fault model."""
 
+from lftrack.scenarios._network import network_spec, parse_network
 from lftrack.scenarios.loader import (
-           RuntimeSettings,
-           Scenario,
-           ScenarioError,
-           SimulationSettings,
-           load,
-           parse,
-           resolve,
-           shipped,
+    RuntimeSettings,
+    Scenario,
+    ScenarioError,
+    SimulationSettings,
+    load,
+    parse,
+    resolve,
+    shipped,
 )
 
-__all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "parse", "resolve",
-           "shipped"]
+__all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "network_spec", "parse",
+           "parse_network", "resolve", "shipped"]

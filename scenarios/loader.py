@@ -20,7 +20,9 @@ from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import REMEDIES, Params, Remedy
 from lftrack.agents.core.profiles import ProfileError, profile_from_spec
 from lftrack.agents.core.reference import METHODS, Problem
+from lftrack.scenarios._network import parse_network
 from lftrack.scenarios._validate import ScenarioError, Table
+from lftrack.transport.faults import FaultModel
 
 __all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "parse",
            "resolve", "shipped"]
@@ -66,7 +68,7 @@ class Scenario:
     duration: float
     simulation: SimulationSettings
     runtime: RuntimeSettings
-    network: dict[str, Any]
+    faults: FaultModel  # the [network] table, parsed once at load (FaultModel.none() when absent)
     assumed: dict[str, Any]  # values the paper leaves open, as stated by the file
     raw: dict[str, Any]  # the file as parsed, for the run record
 
@@ -133,7 +135,7 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         graph.require_reachable()
     except graphs.UnreachableLeaderError as exc:
         raise ScenarioError(source, "graph", str(exc)) from None
-    _check_network(top.raw("network", {}), ["leader", *graph.ids], source)
+    faults = parse_network(top.raw("network", {}), agents=["leader", *graph.ids], source=source)
     return Scenario(
         name=top.string("name", Path(source).stem),
         source=source,
@@ -147,17 +149,10 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         duration=top.number("duration", 60.0, positive=True),
         simulation=_simulation(top.table("simulation")),
         runtime=_runtime(top.table("runtime"), graph.ids),
-        network=dict(top.raw("network", {})),
+        faults=faults,
         assumed=dict(top.raw("assumed", {})),
         raw=data,
     )
-
-
-def _check_network(spec: Any, agents: list[str], source: str) -> None:
-    """Refuse a bad ``[network]`` table at load time (the fault model itself lives in lftrack.transport.faults)."""
-    from lftrack.transport.faults import FaultModel  # late: lftrack.transport.faults reports errors with ScenarioError
-
-    FaultModel.from_spec(spec, agents=agents, source=source)
 
 
 def _graph(t: Table) -> graphs.Graph:

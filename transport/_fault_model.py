@@ -1,14 +1,15 @@
 """The fault model as data: delay and loss laws, per-link faults, partitions, crashes, clock offsets.
 
-Public names are re-exported by :mod:`lftrack.transport.faults`; see its docstring for the semantics.
+Public names are re-exported by :mod:`lftrack.transport.faults`; see its docstring for the semantics. A scenario's
+``[network]`` table is read into these types by :func:`lftrack.scenarios.parse_network` (and written back by
+:func:`lftrack.scenarios.network_spec`); nothing here knows about scenario files.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
-from typing import Any
 
 import numpy as np
 
@@ -211,6 +212,8 @@ class Crash:
 class FaultModel:
     """Everything a run injects. ``FaultModel()`` (or :meth:`none`) injects nothing.
 
+    A scenario carries its own as :attr:`lftrack.scenarios.Scenario.faults` (its ``[network]`` table, parsed once).
+
     >>> FaultModel(default=LinkFaults(delay=Constant(0.05), loss=Bernoulli(0.1)))  # doctest: +ELLIPSIS
     FaultModel(...)
     """
@@ -225,13 +228,6 @@ class FaultModel:
     @classmethod
     def none(cls) -> FaultModel:
         return cls()
-
-    @classmethod
-    def from_spec(cls, spec: Mapping[str, Any], *, agents: Sequence[str], source: str) -> FaultModel:
-        """Parse a scenario's ``[network]`` table; errors are ``ScenarioError(source, key, message)``."""
-        from lftrack.transport._fault_spec import parse_network
-
-        return parse_network(spec, agents=list(agents), source=source)
 
     def link(self, src: str, dst: str) -> LinkFaults:
         """The faults of ``src -> dst``: the default, then every matching override in order."""
@@ -256,9 +252,3 @@ class FaultModel:
         """Injects nothing at all."""
         return (self.default.clean and all(r.apply(self.default).clean for r in self.links) and not self.partitions
                 and not self.crashes and not any(self.clock_offsets.values()))
-
-    def to_spec(self) -> dict[str, Any]:
-        """The ``[network]`` table that :meth:`from_spec` reads back into this model (JSON/TOML-ready)."""
-        from lftrack.transport._fault_spec import to_spec
-
-        return to_spec(self)

@@ -24,7 +24,7 @@ from lftrack.agents.runtime.loop import SystemClock, TickPlan, run_agent
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.scenarios import Scenario
 from lftrack.transport import keys
-from lftrack.transport.faults import FaultModel, FaultyTransport, fault_seed
+from lftrack.transport.faults import FaultyTransport, fault_seed
 
 __all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
 
@@ -123,7 +123,7 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             start = started.result()
         rt = scenario.runtime
         index = scenario.agent_ids.index(opts.agent_id)
-        faults = FaultModel.from_spec(scenario.network, agents=scenario.agent_ids, source=scenario.source)
+        faults = scenario.faults
         plan = TickPlan(t0=start["t0"], rate_hz=rt.rate_of(opts.agent_id), duration=start["duration"],
                         speed=start["speed"], jitter=rt.jitter, offset=faults.clock_offset(opts.agent_id),
                         seed=opts.seed * 1000 + index)

@@ -32,7 +32,7 @@ from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.results import ideal_tick, merge_run, network_statistics, write_distributed_run
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.agents.simulate import ideal_run, run_meta
-from lftrack.scenarios import Scenario
+from lftrack.scenarios import Scenario, network_spec
 from lftrack.transport.faults import FaultInjector, FaultModel, FaultStatistics, Partition, fault_seed
 from lftrack.transport.memory import MemoryBus
 
@@ -55,10 +55,8 @@ class VirtualRun:
 
 
 def fault_model_of(scenario: Scenario, faults: FaultModel | None = None) -> FaultModel:
-    """``faults``, or the scenario's own ``[network]`` table parsed (``FaultModel.none()`` when absent)."""
-    if faults is not None:
-        return faults
-    return FaultModel.from_spec(scenario.network, agents=scenario.agent_ids, source=scenario.source)
+    """``faults``, or the scenario's own (its ``[network]`` table, parsed at load; none if absent)."""
+    return scenario.faults if faults is None else faults
 
 
 def _partition_events(agents: dict[str, VirtualAgent], part: Partition, what: str,
@@ -130,7 +128,7 @@ def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, An
             with TelemetryWriter(out / "agents" / f"{agent}.telemetry") as writer:
                 for record in records:
                     writer.write(record)
-        faults = {"model": result.model.to_spec(), "seed": result.seed, "fault_seed": result.fault_seed,
+        faults = {"model": network_spec(result.model), "seed": result.seed, "fault_seed": result.fault_seed,
                   "statistics": result.fault_statistics._asdict(), "links": result.link_statistics}
         rundir.write_json("faults.json", faults)
         with open(out / "fault_events.jsonl", "w", encoding="utf-8") as f:

@@ -25,7 +25,7 @@ import numpy as np
 from lftrack.agents.analysis.timeseries_io import load_npz
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.runtime.virtual import simulate_virtual, summarize
-from lftrack.scenarios import Scenario, load
+from lftrack.scenarios import Scenario, load, parse_network
 from lftrack.transport.faults import FaultModel, FaultStatistics
 
 __all__ = ["RunResult", "d_growth", "loss_rate", "ratio_to_ideal", "resolve_faults", "run", "tail_error",
@@ -58,7 +58,7 @@ def resolve_faults(scenario: Scenario, faults: FaultModel | Mapping[str, Any] | 
     """A :class:`FaultModel` from a model, a ``[network]``-style dict, or ``None`` (the scenario's own)."""
     if faults is None or isinstance(faults, FaultModel):
         return faults
-    return FaultModel.from_spec(faults, agents=scenario.agent_ids, source=f"{scenario.name} (test faults)")
+    return parse_network(faults, agents=scenario.agent_ids, source=f"{scenario.name} (test faults)")
 
 
 def run(scenario: str | Scenario, *, faults: FaultModel | Mapping[str, Any] | None = None, virtual: bool = True,

@@ -10,6 +10,7 @@ import pytest
 
 from lftrack import scenarios
 from lftrack.scenarios import ScenarioError
+from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
 
 PAPER_L = np.array([[2, -1, 0, 0, -1], [-1, 2, -1, 0, 0], [0, -1, 2, -1, 0], [0, 0, -1, 2, -1], [-1, 0, 0, -1, 2]])
 
@@ -86,3 +87,16 @@ def test_builders_and_vectors() -> None:
     s = scenarios.parse(data, "inline")
     assert s.graph.n == 50 and s.dim == 2 and s.graph.b[[0, 6]].tolist() == [1.0, 1.0]
     assert s.leader.u0(1.0)[1] == 0.5
+
+
+def test_the_network_table_is_parsed_once_at_load() -> None:
+    assert scenarios.load("paper-first-order").faults == FaultModel.none()
+    data = tomllib.loads(BASE)
+    data["network"] = {"seed": 3, "default": {"delay": 0.01, "loss": 0.1}}
+    s = scenarios.parse(data, "inline")
+    assert s.faults == FaultModel(default=LinkFaults(delay=Constant(0.01), loss=Bernoulli(0.1)), seed=3)
+    assert scenarios.parse_network(scenarios.network_spec(s.faults), agents=s.agent_ids, source="x") == s.faults
+    data["network"] = {"link": [{"src": "f9"}]}
+    with pytest.raises(ScenarioError) as info:
+        scenarios.parse(data, "inline")
+    assert info.value.key == "network.link[0].src"

@@ -20,7 +20,7 @@ def paper() -> Scenario:
     """
     sc = scenarios.load("paper-first-order")
     return dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, rate_hz=100.0, rates={}, jitter=0.0),
-                               network={})
+                               faults=FaultModel.none())
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,4 @@
-"""The fault model as data: the builder API, link resolution, partitions, and ``from_spec`` with its errors."""
+"""The fault model as data: the builder API, link resolution, partitions, and ``parse_network`` with its errors."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from lftrack.scenarios import ScenarioError
+from lftrack.scenarios import ScenarioError, network_spec, parse_network
 from lftrack.transport.faults import (
     Bernoulli,
     Constant,
@@ -59,7 +59,7 @@ f2 = 0.05
 
 
 def parse(spec: dict[str, Any]) -> FaultModel:
-    return FaultModel.from_spec(spec, agents=AGENTS, source="test.toml")
+    return parse_network(spec, agents=AGENTS, source="test.toml")
 
 
 def test_builder_api_and_link_resolution() -> None:
@@ -81,7 +81,7 @@ def test_the_documented_example_parses_and_round_trips() -> None:
     assert model.windows("f2", "f3") == ()
     assert model.crashes_of("f3") == (Crash("f3", 20.0, 25.0, False),)
     assert model.clock_offset("f2") == 0.05 and model.clock_offset("f1") == 0.0
-    assert parse(model.to_spec()) == model
+    assert parse(network_spec(model)) == model
 
 
 def test_bare_numbers_mean_constant_delay_and_bernoulli_loss() -> None:
@@ -126,7 +126,7 @@ def test_partitions_links_directed_and_groups() -> None:
     ({"crash": [{"agent": "f1", "at": 1.0}, {"agent": "f1", "at": 3.0}]}, "network.crash"),
     ({"clock_offset": {"f6": 0.1}}, "network.clock_offset.f6"),
 ])
-def test_from_spec_errors_name_the_key(spec: dict[str, Any], key: str) -> None:
+def test_parse_network_errors_name_the_key(spec: dict[str, Any], key: str) -> None:
     with pytest.raises(ScenarioError) as info:
         parse(spec)
     assert info.value.key == key, str(info.value)

@@ -11,7 +11,7 @@ import pytest
 
 from lftrack.agents.runtime.virtual import simulate_virtual
 from lftrack.agents.testing import RunResult, loss_rate, run, tail_error, window_error
-from lftrack.scenarios import Scenario
+from lftrack.scenarios import Scenario, parse_network
 from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults, Uniform
 
 pytestmark = pytest.mark.timeout(120)
@@ -126,7 +126,7 @@ def test_the_run_directory_is_the_one_real_runs_leave(paper: Scenario, tmp_path)
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["virtual"]["seed"] == 5 and metrics["faults"]["statistics"]["lost"] > 0
     faults = json.loads((out / "faults.json").read_text())
-    assert FaultModel.from_spec(faults["model"], agents=paper.agent_ids, source="faults.json") == NOISY
+    assert parse_network(faults["model"], agents=paper.agent_ids, source="faults.json") == NOISY
     lines = (out / "fault_events.jsonl").read_text().splitlines()
     assert len(lines) == sum(faults["statistics"][k] for k in ("lost", "duplicated", "reordered"))
     assert result.records == run(paper, faults=NOISY, duration=3.0, seed=5).records

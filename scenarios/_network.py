@@ -1,5 +1,8 @@
 """A scenario's ``[network]`` table ↔ :class:`~lftrack.transport.faults.FaultModel`, with errors that name the key.
 
+The loader parses the table once (:attr:`~lftrack.scenarios.Scenario.faults`); the model types live in
+:mod:`lftrack.transport.faults`, which knows nothing of scenario files.
+
 ::
 
     [network]
@@ -21,13 +24,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from itertools import pairwise
 from typing import Any, TypeVar
 
 from lftrack.scenarios._validate import ScenarioError, Table
-from lftrack.transport._fault_model import (
+from lftrack.transport.faults import (
     Bernoulli,
     Constant,
     Crash,
@@ -43,7 +46,7 @@ from lftrack.transport._fault_model import (
     Uniform,
 )
 
-__all__ = ["parse_network", "to_spec"]
+__all__ = ["network_spec", "parse_network"]
 
 T = TypeVar("T")
 _DELAYS: dict[str, tuple[type, tuple[str, ...]]] = {
@@ -146,8 +149,12 @@ def _crash(t: Table, agents: list[str]) -> Crash:
     return Crash(agent, at, restart, resume)
 
 
-def parse_network(spec: Mapping[str, Any], *, agents: list[str], source: str) -> FaultModel:
-    """Parse ``spec`` (the ``[network]`` table) for a run of ``agents``."""
+def parse_network(spec: Mapping[str, Any], *, agents: Sequence[str], source: str) -> FaultModel:
+    """Parse ``spec`` (the ``[network]`` table) for a run of ``agents``; ``{}`` is :meth:`FaultModel.none`.
+
+    Raises :class:`ScenarioError` naming ``source`` and the key (``network.link[0].src``) and what is expected.
+    """
+    agents = list(agents)
     top = Table(source, spec, "network")
     top.refuse_unknown({"seed", "default", "link", "partition", "crash", "clock_offset"})
     seed = top.integer("seed", minimum=0) if top.has("seed") else None
@@ -181,8 +188,8 @@ def _fields_spec(values: Mapping[str, Any]) -> dict[str, Any]:
     return {k: _law_spec(v) if k in ("delay", "loss") else v for k, v in values.items() if v is not None}
 
 
-def to_spec(model: FaultModel) -> dict[str, Any]:
-    """The ``[network]`` table of ``model`` (round-trips through :func:`parse_network`)."""
+def network_spec(model: FaultModel) -> dict[str, Any]:
+    """The ``[network]`` table of ``model``, JSON/TOML-ready (round-trips through :func:`parse_network`)."""
     out: dict[str, Any] = {"default": _fields_spec(asdict(model.default) | {
         "delay": model.default.delay, "loss": model.default.loss})}
     if model.seed is not None:
