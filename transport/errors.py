@@ -27,16 +27,18 @@ __all__ = [
     "WireError",
 ]
 
-#: Reasons :func:`lftrack.transport.wire.decode` rejects a payload for.
+#: Reasons :func:`lftrack.transport.wire.decode` and :func:`~lftrack.transport.wire.decode_start` reject payloads for.
 DECODE_REASONS: tuple[str, ...] = (
     "oversize",  # longer than max_size bytes
     "malformed",  # not msgpack, not a map, or trailing bytes
     "version",  # schema version is not one this code reads
     "missing",  # a required key is absent (or there are no estimate fields)
     "type",  # a value has the wrong type or form (e.g. seq is a string, src is not an agent id)
-    "non_finite",  # NaN or infinity in the stamp or an estimate
+    "non_finite",  # NaN or infinity in the stamp or an estimate (or a start message)
     "dim",  # a vector is not 1..3 float64 values, or the fields disagree in length
     "unknown_field",  # a key or estimate name outside the schema
+    "out_of_range",  # a start message's speed or duration outside its bounds
+    "clock_skew",  # a start message's run is not within a day of the receiver's wall clock
 )
 #: Reasons :func:`lftrack.transport.wire.check_envelope` rejects a decoded message for.
 ENVELOPE_REASONS: tuple[str, ...] = (

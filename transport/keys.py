@@ -2,13 +2,16 @@
 
 Layout (``<run>`` a run id, ``<src>``/``<dst>``/``<agent>`` agent ids)::
 
-    lftrack/<run>/<src>/<dst>     one estimate stream per directed link
-    lftrack/<run>/*/<me>          what an agent subscribes to (its inbox)
-    lftrack/<run>/alive/<agent>   liveliness token of an agent
+    lftrack/<run>/<src>/<dst>           one estimate stream per directed link
+    lftrack/<run>/*/<me>                what an agent subscribes to (its inbox)
+    lftrack/<run>/alive/<agent>         liveliness token of an agent
+    lftrack/<run>/control/start         the coordinator's start message (wire.StartMessage)
+    lftrack/<run>/control/coordinator   liveliness token of the coordinator
 
-Agent ids are ``"leader"`` and ``"f1"``, ``"f2"``, ... (no leading zeros); ``"alive"`` is
-reserved. Run ids match ``[A-Za-z0-9_-]{1,64}``. :func:`key_matches` implements zenoh's
-``*`` (exactly one chunk) and ``**`` (any number of chunks, including none) for the
+Agent ids are ``"leader"`` and ``"f1"``, ``"f2"``, ... (no leading zeros); ``"alive"`` and
+``"control"`` are reserved (neither is an agent id, so control keys are never data keys and
+faults never touch them). Run ids match ``[A-Za-z0-9_-]{1,64}``. :func:`key_matches` implements
+zenoh's ``*`` (exactly one chunk) and ``**`` (any number of chunks, including none) for the
 in-memory transport.
 """
 
@@ -21,10 +24,13 @@ from lftrack.transport.errors import InvalidKeyError
 
 __all__ = [
     "ALIVE",
+    "CONTROL",
     "LEADER",
     "PREFIX",
     "alive_key",
     "alive_pattern",
+    "control_key",
+    "coordinator_key",
     "data_key",
     "follower_id",
     "inbox_key",
@@ -39,6 +45,7 @@ __all__ = [
 PREFIX = "lftrack"
 LEADER = "leader"
 ALIVE = "alive"  # reserved chunk: never an agent id
+CONTROL = "control"  # reserved chunk of the run's control plane: never an agent id
 
 _RUN_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _AGENT_RE = re.compile(r"leader|f[1-9][0-9]{0,8}")
@@ -89,6 +96,16 @@ def alive_key(run: str, agent: str) -> str:
 def alive_pattern(run: str) -> str:
     """Key expression matching every liveliness token of the run: ``lftrack/<run>/alive/*``."""
     return f"{PREFIX}/{validate_run_id(run)}/{ALIVE}/*"
+
+
+def control_key(run: str) -> str:
+    """Key of the coordinator's start message: ``lftrack/<run>/control/start``."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/start"
+
+
+def coordinator_key(run: str) -> str:
+    """Liveliness token key of the run's coordinator: ``lftrack/<run>/control/coordinator``."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/coordinator"
 
 
 def _split(key: str, what: str) -> list[str]:

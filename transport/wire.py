@@ -15,6 +15,10 @@ Vectors travel as raw little-endian float64 bytes (``bin``): bit-exact, a little
 :func:`decode` rejects anything else with a :class:`~lftrack.transport.errors.WireError` whose
 ``reason`` is one of :data:`REJECT_REASONS`; :func:`check_envelope` then checks the message
 against its key and the receiver.
+
+The control plane has one message, the coordinator's start (:class:`StartMessage`, on
+:func:`~lftrack.transport.keys.control_key`): the msgpack map ``{"t0", "duration", "speed"}``, read
+as strictly by :func:`decode_start`.
 """
 
 from __future__ import annotations
@@ -31,18 +35,34 @@ import msgpack
 import numpy as np
 
 from lftrack.transport import keys
+from lftrack.transport._start import (
+    MAX_CLOCK_SKEW,
+    MAX_DURATION,
+    MAX_SPEED,
+    START_MAX_SIZE,
+    StartMessage,
+    decode_start,
+    encode_start,
+)
 from lftrack.transport.errors import REJECT_REASONS, InvalidKeyError, WireError
 
 __all__ = [
     "FIELD_NAMES",
+    "MAX_CLOCK_SKEW",
     "MAX_DIM",
+    "MAX_DURATION",
+    "MAX_SPEED",
     "REJECT_REASONS",
     "SCHEMA_VERSION",
+    "START_MAX_SIZE",
     "Message",
+    "StartMessage",
     "WireError",
     "check_envelope",
     "decode",
+    "decode_start",
     "encode",
+    "encode_start",
     "trusted_message",
 ]
 

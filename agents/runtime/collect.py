@@ -32,9 +32,10 @@ import numpy as np
 from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
 from lftrack.agents.runtime.launch import interruptible
-from lftrack.agents.runtime.process import control_key, encode_start
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.scenarios import Scenario
+from lftrack.transport.keys import control_key
+from lftrack.transport.wire import StartMessage, encode_start
 
 __all__ = ["CollectOptions", "RejoiningCoordinator", "collect_to_dir", "read_segments", "tracking_errors"]
 
@@ -85,7 +86,7 @@ class RejoiningCoordinator(Coordinator):
                 _log.info("run %s: t0 = %.6f, ends at t = %g s (wall %.3f)", self.run, self.t0, self.duration,
                           self.t0 + self.duration / self.speed)
             if self.t0 is not None and self._pending:
-                payload = encode_start(self.t0, self.duration, self.speed)
+                payload = encode_start(StartMessage(self.t0, self.duration, self.speed))
                 for agent, left in list(self._pending.items()):
                     if left == START_REPEATS:
                         self.resent.append({"t": self.speed * (time.time() - self.t0), "agent": agent})

@@ -12,8 +12,9 @@ from collections.abc import Mapping
 from typing import Any
 
 from lftrack.agents.progress import Progress
-from lftrack.agents.runtime.process import control_key, coordinator_key, encode_start
 from lftrack.transport import keys
+from lftrack.transport.keys import control_key, coordinator_key
+from lftrack.transport.wire import StartMessage, encode_start
 
 __all__ = ["Coordinator", "PresenceTimeout"]
 
@@ -28,6 +29,7 @@ class PresenceTimeout(RuntimeError):
 class Coordinator:
     def __init__(self, transport: Any, run: str, agents: list[str], *, speed: float, duration: float) -> None:
         self.transport, self.run, self.agents = transport, run, list(agents)
+        StartMessage(time.time(), duration, speed)  # a ValueError now, not after every agent showed up
         self.speed, self.duration = speed, duration
         self.present: set[str] = set()
         self.events: list[dict[str, Any]] = []
@@ -65,7 +67,7 @@ class Coordinator:
     async def start_and_follow(self) -> None:
         """Hand out ``t0``, then show progress until the run's end in simulated time."""
         self.t0 = time.time() + START_LEAD_S
-        payload = encode_start(self.t0, self.duration, self.speed)
+        payload = encode_start(StartMessage(self.t0, self.duration, self.speed))
         end = self.t0 + self.duration / self.speed
         with Progress(self.duration, f"run {self.run}") as bar:
             for _ in range(START_REPEATS):

@@ -2,61 +2,77 @@
 
 The agent opens its session, subscribes to its inbox and to the run's control key, declares its
 liveliness token, then waits for a coordinator's start message (``t0``, the shared start time) unless
-``t0`` is given. It stops at the end of the run, on SIGINT/SIGTERM, or when the coordinator that
-started it has been gone for :data:`ORPHAN_GRACE_S` (a partition shorter than that is ridden out); its
-session is always closed.
+``t0`` is given; a start message that does not decode (:func:`lftrack.transport.wire.decode_start`) is
+counted by reason, logged at most every :data:`START_LOG_INTERVAL_S` and ignored. It stops at the end of
+the run, on SIGINT/SIGTERM, or when the coordinator that started it has been gone for
+:data:`ORPHAN_GRACE_S` (a partition shorter than that is ridden out); its session is always closed.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import signal
 import time
-from dataclasses import dataclass
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
-
-import msgpack
 
 from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.loop import SystemClock, TickPlan, run_agent
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.scenarios import Scenario
 from lftrack.transport import keys
+from lftrack.transport.errors import WireError
 from lftrack.transport.faults import FaultyTransport, fault_seed
+from lftrack.transport.keys import control_key, coordinator_key
+from lftrack.transport.wire import StartMessage, decode_start
 
-__all__ = ["AgentOptions", "StartTimeout", "agent_main", "control_key", "coordinator_key", "encode_start"]
+__all__ = ["AgentOptions", "StartListener", "StartTimeout", "agent_main"]
 
 _log = logging.getLogger("lftrack.agent")
 
 
 EXIT_STOPPED_EARLY = 3  # SIGINT/SIGTERM or a lost coordinator ended the agent before the run's end
 ORPHAN_GRACE_S = 30.0  # wall seconds an agent keeps running after its coordinator disappeared
+START_LOG_INTERVAL_S = 5.0  # wall seconds between two log lines about invalid start messages
 
 
 class StartTimeout(RuntimeError):
     """No coordinator sent the start message in time."""
 
 
-def control_key(run: str) -> str:
-    return f"{keys.PREFIX}/{run}/control/start"
+class StartListener:
+    """The handler of the control key: the first valid start message resolves ``started``.
 
+    Anything else on the key is counted in :attr:`rejected` (by :class:`~lftrack.transport.errors.WireError`
+    reason), logged at most once per ``interval`` wall seconds with the count since, and ignored: a bad
+    packet never stops an agent. ``wall`` (epoch s) bounds ``t0`` (:func:`~lftrack.transport.wire.decode_start`).
+    """
 
-def coordinator_key(run: str) -> str:
-    return f"{keys.PREFIX}/{run}/control/coordinator"
+    def __init__(self, agent: str, started: asyncio.Future[StartMessage], *, interval: float = START_LOG_INTERVAL_S,
+                 wall: Callable[[], float] = time.time, monotonic: Callable[[], float] = time.monotonic) -> None:
+        self.agent, self.started, self.interval = agent, started, interval
+        self.rejected: Counter[str] = Counter()
+        self._wall, self._monotonic = wall, monotonic
+        self._logged, self._since = -math.inf, 0
 
-
-def encode_start(t0: float, duration: float, speed: float) -> bytes:
-    return msgpack.packb({"t0": t0, "duration": duration, "speed": speed})
-
-
-def _decode_start(payload: bytes) -> dict[str, float] | None:
-    try:
-        start = msgpack.unpackb(payload)
-        return {k: float(start[k]) for k in ("t0", "duration", "speed")}
-    except (ValueError, TypeError, KeyError, msgpack.UnpackException):
-        return None
+    def __call__(self, key: str, payload: bytes) -> None:
+        try:
+            start = decode_start(payload, now=self._wall())
+        except WireError as exc:
+            self.rejected[exc.reason] += 1
+            self._since += 1
+            now = self._monotonic()
+            if now - self._logged >= self.interval:
+                _log.warning("%s: ignored %d invalid start message(s) on %s: %s", self.agent, self._since, key, exc)
+                self._logged, self._since = now, 0
+            return
+        if not self.started.done():
+            self.started.set_result(start)
 
 
 @dataclass(frozen=True)
@@ -81,15 +97,11 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    started: asyncio.Future[StartMessage] = loop.create_future()
+    on_start = StartListener(opts.agent_id, started)
     transport = ZenohTransport.open(zenoh_options, loop)
     try:
-        started: asyncio.Future[dict[str, float]] = loop.create_future()
         coordinator_seen = False
-
-        def on_start(key: str, payload: bytes) -> None:
-            start = _decode_start(payload)
-            if start is not None and not started.done():
-                started.set_result(start)
 
         orphaned: list[asyncio.TimerHandle] = []
 
@@ -108,8 +120,8 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
         transport.watch_tokens(coordinator_key(opts.run), on_coordinator)
         transport.declare_token(keys.alive_key(opts.run, opts.agent_id))
         if opts.t0 is not None:
-            start = {"t0": opts.t0, "duration": opts.duration or scenario.duration,
-                     "speed": opts.speed or scenario.runtime.speed}
+            start = asdict(StartMessage(opts.t0, opts.duration or scenario.duration,
+                                        opts.speed or scenario.runtime.speed))
         else:
             waiter = asyncio.ensure_future(stop.wait())
             done, _ = await asyncio.wait({started, waiter}, timeout=opts.start_timeout,
@@ -120,7 +132,7 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             if not done:
                 raise StartTimeout(f"{opts.agent_id}: no start message on {control_key(opts.run)} within "
                                    f"{opts.start_timeout:g} s; is the coordinator (lftrack run / collect) up?")
-            start = started.result()
+            start = asdict(started.result())
         rt = scenario.runtime
         index = scenario.agent_ids.index(opts.agent_id)
         faults = scenario.faults
@@ -144,4 +156,7 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                 return EXIT_STOPPED_EARLY
         return 0
     finally:
+        if on_start.rejected:
+            _log.warning("%s: ignored %d invalid start message(s) in all, by reason: %s", opts.agent_id,
+                         on_start.rejected.total(), dict(on_start.rejected))
         transport.close()
