@@ -23,6 +23,7 @@ import re
 from pathlib import Path
 
 from lftrack import scenarios
+from lftrack.agents.runtime.command import agent_command
 from lftrack.agents.runtime.launch import mesh
 from lftrack.scenarios import Scenario
 
@@ -162,10 +163,9 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
     ]
     body: list[str] = []
     for a in agents:
-        cmd = ["--scenario", scenario_ref, "--id", a, "--run", run, "--out", TELEMETRY, "--start-timeout", "86400",
-               "-l", f"tcp/0.0.0.0:{PORT}"]
-        for e in dials[a]:
-            cmd += ["-e", e]
+        # the supervisor runs `lftrack agent "$@"`: the command is what follows the subcommand
+        cmd = agent_command(scenario_ref, a, run=run, out=TELEMETRY, start_timeout=86400,
+                            listen=[f"tcp/0.0.0.0:{PORT}"], connect=dials[a])[1:]
         body += [f"  {a}:", "    <<: *agent", "    command: " + _flow(cmd, 13)]
         if deps[a]:
             body += ["    depends_on:"]

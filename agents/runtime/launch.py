@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import asyncio
 import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
+from lftrack.agents.runtime.command import agent_command, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.telemetry import read_records
@@ -41,11 +41,8 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
 async def _spawn(scenario: Scenario, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float) -> asyncio.subprocess.Process:
     log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
-    args = [sys.executable, "-m", "lftrack", "agent", "--scenario", scenario.source, "--id", agent,
-            "--run", run, "--listen", listen, "--out", str(out / "agents"), "--speed", repr(speed),
-            "--duration", repr(duration)]
-    for endpoint in connect:
-        args += ["--connect", endpoint]
+    args = python_command(agent_command(scenario.source, agent, run=run, out=out / "agents", listen=[listen],
+                                        connect=connect, speed=speed, duration=duration))
     try:
         return await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
                                                     stderr=asyncio.subprocess.STDOUT, start_new_session=True)

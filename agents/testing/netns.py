@@ -219,15 +219,11 @@ class NetnsLab:
         """``lftrack agent`` in its namespace, listening on :meth:`endpoint` (``cfg``: zenoh ``KEY:VALUE``
         overrides); its log in ``out/logs/<id>.log``."""
         (out / "logs").mkdir(parents=True, exist_ok=True)
-        args = [sys.executable, "-m", "lftrack", "agent", "--scenario", scenario.source, "--id", agent_id,
-                "--run", run, "-l", self.endpoint(agent_id), "--out", str(out / "agents")]
-        for endpoint in connect:
-            args += ["-e", endpoint]
-        for entry in cfg:
-            args += ["--cfg", entry]
-        for flag, value in (("--speed", speed), ("--duration", duration)):
-            if value is not None:
-                args += [flag, repr(value)]
+        from lftrack.agents.runtime.command import agent_command, python_command
+
+        args = python_command(agent_command(scenario.source, agent_id, run=run, out=out / "agents",
+                                            listen=[self.endpoint(agent_id)], connect=connect, speed=speed,
+                                            duration=duration, cfg=cfg))
         with open(out / "logs" / f"{agent_id}.log", "wb") as log:
             return self.popen(agent_id, args, stdout=log)
 

@@ -1,0 +1,58 @@
+"""The one spelling of an agent's command line (``lftrack agent ...``), for every place that starts agents.
+
+:func:`agent_command` gives the arguments after the program; the local launcher and the netns lab run
+them with this interpreter (:func:`python_command`), and ``lftrack compose`` puts them (after the
+subcommand, which its supervisor script supplies) into each service's ``command:``. Flags are those of
+:func:`lftrack.agents.cli.build_parser`, in a fixed order, so the same inputs give the same list.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["AGENT", "agent_command", "python_command"]
+
+AGENT = "agent"  # the subcommand
+
+
+def _number(value: float) -> str:
+    """Exact and plain: ``86400`` for an int, ``repr`` of the float otherwise (``2.0``, ``0.1``)."""
+    if isinstance(value, bool):
+        raise TypeError(f"expected a number, got {value!r}")
+    return str(value) if isinstance(value, int) else repr(float(value))
+
+
+def agent_command(scenario_source: str, agent_id: str, *, run: str, out: str | Path, listen: Sequence[str] = (),
+                  connect: Sequence[str] = (), speed: float | None = None, duration: float | None = None,
+                  start_timeout: float | None = None, cfg: Sequence[str] = (), mode: str | None = None,
+                  extra: Sequence[str] = ()) -> list[str]:
+    """``["agent", "--scenario", scenario_source, "--id", agent_id, ...]``: the ``lftrack`` arguments of one agent.
+
+    ``out`` is its telemetry folder; ``listen``/``connect`` zenoh endpoints (``-l``/``-e``, one flag each),
+    ``cfg`` zenoh ``KEY:VALUE`` entries, ``mode`` ``peer`` or ``client``; ``speed``, ``duration`` and
+    ``start_timeout`` are left to the agent's defaults when ``None``; ``extra`` is appended as is.
+    """
+    for name, value in (("scenario_source", scenario_source), ("agent_id", agent_id), ("run", run)):
+        if not isinstance(value, str) or not value:
+            raise ValueError(f"{name} must be a non-empty string, got {value!r}")
+    args = [AGENT, "--scenario", scenario_source, "--id", agent_id, "--run", run, "--out", str(out)]
+    if start_timeout is not None:
+        args += ["--start-timeout", _number(start_timeout)]
+    if mode is not None:
+        args += ["--mode", mode]
+    for flag, values in (("-l", listen), ("-e", connect), ("--cfg", cfg)):
+        if isinstance(values, str):
+            raise TypeError(f"{flag}: expected a sequence of strings, got the string {values!r}")
+        for value in values:
+            args += [flag, value]
+    for flag, number in (("--speed", speed), ("--duration", duration)):
+        if number is not None:
+            args += [flag, _number(number)]
+    return [*args, *extra]
+
+
+def python_command(args: Sequence[str]) -> list[str]:
+    """``[sys.executable, "-m", "lftrack", *args]``: ``args`` run by this interpreter's lftrack."""
+    return [sys.executable, "-m", "lftrack", *args]
