@@ -12,6 +12,7 @@ import numpy as np
 
 from lftrack.agents.core.algorithms import reference_of
 from lftrack.agents.core.profiles import profile_to_spec
+from lftrack.scenarios._network import network_spec
 
 if TYPE_CHECKING:
     from lftrack.scenarios.loader import Scenario
@@ -48,7 +49,7 @@ def scenario_spec(scenario: Scenario) -> dict[str, Any]:
         "initial": {"x": _rows(scenario.leader.x0, scenario.x_init)},
         "simulation": {"dt": sim.dt, "method": sim.method, "record_dt": sim.record_dt},
         "runtime": runtime,
-        "network": dict(scenario.network),
+        "network": network_spec(scenario.faults),
         "assumed": dict(scenario.assumed),
     }
     if scenario.v_init is not None:

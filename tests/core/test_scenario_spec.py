@@ -23,7 +23,7 @@ def _same(a: scenarios.Scenario, b: scenarios.Scenario) -> None:
         np.testing.assert_array_equal(a.v_init, b.v_init)
         np.testing.assert_array_equal(a.leader.v0, b.leader.v0)
     assert (a.graph.A != b.graph.A).nnz == 0 and np.array_equal(a.graph.b, b.graph.b)
-    assert a.runtime == b.runtime and a.simulation == b.simulation and a.network == b.network
+    assert a.runtime == b.runtime and a.simulation == b.simulation and a.faults == b.faults
 
 
 @pytest.mark.parametrize("name", sorted(scenarios.shipped()))
