@@ -8,11 +8,17 @@ subcommand, which its supervisor script supplies) into each service's ``command:
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-__all__ = ["AGENT", "agent_command", "python_command"]
+if TYPE_CHECKING:
+    from lftrack.scenarios import Scenario
+
+__all__ = ["AGENT", "agent_command", "agent_scenario_file", "python_command"]
 
 AGENT = "agent"  # the subcommand
 
@@ -56,3 +62,18 @@ def agent_command(scenario_source: str, agent_id: str, *, run: str, out: str | P
 def python_command(args: Sequence[str]) -> list[str]:
     """``[sys.executable, "-m", "lftrack", *args]``: ``args`` run by this interpreter's lftrack."""
     return [sys.executable, "-m", "lftrack", *args]
+
+
+def agent_scenario_file(scenario: Scenario, folder: Path) -> Path:
+    """Write ``scenario`` as the table agents load (``folder/scenario.json``) and return its path.
+
+    Agents started on this machine load this copy, not the scenario's original file: so a scenario built or
+    changed in Python runs as it is (see :func:`lftrack.scenarios.scenario_spec`)."""
+    from lftrack.scenarios import scenario_spec
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "scenario.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(scenario_spec(scenario), indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    return path

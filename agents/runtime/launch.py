@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
-from lftrack.agents.runtime.command import agent_command, python_command
+from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.telemetry import read_records
@@ -38,10 +38,10 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
     return {a: sorted(endpoints[b] for b in peers if order[b] > order[a]) for a, peers in links.items()}
 
 
-async def _spawn(scenario: Scenario, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
+async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float) -> asyncio.subprocess.Process:
     log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
-    args = python_command(agent_command(scenario.source, agent, run=run, out=out / "agents", listen=[listen],
+    args = python_command(agent_command(str(source), agent, run=run, out=out / "agents", listen=[listen],
                                         connect=connect, speed=speed, duration=duration))
     try:
         return await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
@@ -77,13 +77,13 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
     from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    (out / "agents").mkdir(parents=True, exist_ok=True)
+    source = agent_scenario_file(scenario, out / "agents")  # the scenario as it is, also if built in Python
     endpoints = {a: free_tcp_endpoint() for a in scenario.agent_ids}
     dials = mesh(scenario, endpoints)
     procs: dict[str, asyncio.subprocess.Process] = {}
     try:
         for agent in scenario.agent_ids:
-            procs[agent] = await _spawn(scenario, agent, run=run, listen=endpoints[agent], connect=dials[agent],
+            procs[agent] = await _spawn(source, agent, run=run, listen=endpoints[agent], connect=dials[agent],
                                         out=out, speed=speed, duration=duration)
         loop = asyncio.get_running_loop()
         transport = ZenohTransport.open(ZenohOptions(connect=list(endpoints.values())), loop)

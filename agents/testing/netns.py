@@ -219,9 +219,10 @@ class NetnsLab:
         """``lftrack agent`` in its namespace, listening on :meth:`endpoint` (``cfg``: zenoh ``KEY:VALUE``
         overrides); its log in ``out/logs/<id>.log``."""
         (out / "logs").mkdir(parents=True, exist_ok=True)
-        from lftrack.agents.runtime.command import agent_command, python_command
+        from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
 
-        args = python_command(agent_command(scenario.source, agent_id, run=run, out=out / "agents",
+        source = agent_scenario_file(scenario, out / "agents")
+        args = python_command(agent_command(str(source), agent_id, run=run, out=out / "agents",
                                             listen=[self.endpoint(agent_id)], connect=connect, speed=speed,
                                             duration=duration, cfg=cfg))
         with open(out / "logs" / f"{agent_id}.log", "wb") as log:

@@ -56,3 +56,17 @@ def test_the_plugin_runs_as_real_processes(on_path: None, tmp_path: Path) -> Non
     for f in ("f1", "f2", "f3", "f4", "f5"):
         ticks = [r for r in read_records(out / "agents" / f"{f}.telemetry") if r["k"] == "tick"]
         assert set(ticks[-1]["v"]) == {"x", "u", "w"}  # the plug-in's declared records
+
+
+@pytest.mark.integration
+def test_a_scenario_changed_in_python_reaches_the_agent_processes(tmp_path: Path) -> None:
+    from lftrack.agents.core.profiles import Constant
+
+    sc = lftrack.load_scenario("paper-first-order")
+    changed = dataclasses.replace(sc, leader=dataclasses.replace(sc.leader, profiles=(Constant(-0.7),)),
+                                  params=dataclasses.replace(sc.params, k1=3.0))
+    result = lftrack.run(changed, out=tmp_path / "run", duration=3.0)
+    leader = [r for r in result.records["leader"] if r["k"] == "tick"]
+    assert leader and all(r["v"]["u0"] == [-0.7] for r in leader)  # the leader process ran the changed input
+    loaded = lftrack.load_scenario(tmp_path / "run" / "agents" / "scenario.json")
+    assert loaded.params.k1 == 3.0 and loaded.leader.profiles == (Constant(-0.7),)
