@@ -56,7 +56,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from lftrack.agents.runtime.launch import run_to_dir
 
-        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration)
+        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed)
     print(summary_table(metrics))
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
@@ -218,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=_positive, help="simulated seconds per wall second (default: the scenario's)")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
-    p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and faults (virtual runs)")
+    p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")

@@ -39,10 +39,11 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
 
 
 async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
-                 speed: float, duration: float) -> asyncio.subprocess.Process:
+                 speed: float, duration: float, seed: int) -> asyncio.subprocess.Process:
     log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
     args = python_command(agent_command(str(source), agent, run=run, out=out / "agents", listen=[listen],
-                                        connect=connect, speed=speed, duration=duration))
+                                        connect=connect, speed=speed, duration=duration,
+                                        extra=["--seed", str(seed)] if seed else ()))
     try:
         return await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
                                                     stderr=asyncio.subprocess.STDOUT, start_new_session=True)
@@ -71,7 +72,7 @@ async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float) 
     return {a: p.returncode for a, p in procs.items()}
 
 
-async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float,
+async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float, seed: int = 0,
                  presence_timeout: float = 60.0) -> dict[str, Any]:
     """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events)."""
     from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
@@ -84,7 +85,7 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
     try:
         for agent in scenario.agent_ids:
             procs[agent] = await _spawn(source, agent, run=run, listen=endpoints[agent], connect=dials[agent],
-                                        out=out, speed=speed, duration=duration)
+                                        out=out, speed=speed, duration=duration, seed=seed)
         loop = asyncio.get_running_loop()
         transport = ZenohTransport.open(ZenohOptions(connect=list(endpoints.values())), loop)
         try:
@@ -103,15 +104,17 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
 
 
 def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, duration: float | None = None,
-               run: str | None = None) -> dict[str, Any]:
-    """``lftrack run``: launch, then write the run directory. Returns the metrics."""
+               run: str | None = None, seed: int = 0) -> dict[str, Any]:
+    """``lftrack run``: launch, then write the run directory. Returns the metrics.
+
+    ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs."""
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = run or f"run{int(time.time() * 1000) % 10**9}"
     require_fresh_telemetry(out)
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
-        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration)))
+        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed)))
         failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
         if failed:
             raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"

@@ -14,101 +14,17 @@ point) gives the fixture ``lftrack_run``, a wrapper around :func:`run`::
 
 from __future__ import annotations
 
-import inspect
 import math
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 
 from lftrack.agents.analysis.metrics import error_signals, tail_per_follower
-from lftrack.agents.analysis.timeseries_io import load_npz
-from lftrack.agents.runtime.telemetry import read_records
-from lftrack.agents.runtime.virtual import simulate_virtual, summarize
-from lftrack.scenarios import Scenario, load, parse_network
-from lftrack.transport.faults import FaultModel, FaultStatistics
+from lftrack.agents.api import RunResult, resolve_faults
+from lftrack.agents.api import run_scenario as run
 
 __all__ = ["RunResult", "d_growth", "loss_rate", "ratio_to_ideal", "resolve_faults", "run", "tail_error",
            "tracking_error", "window_error"]
-
-
-@dataclass(frozen=True)
-class RunResult:
-    """One run: its metrics (as in ``metrics.json``), merged time series, per-agent records and faults."""
-
-    scenario: Scenario
-    metrics: dict[str, Any]
-    timeseries: dict[str, np.ndarray]
-    records: dict[str, list[dict[str, Any]]]
-    faults: FaultStatistics | None = None  # what the fault injector did (virtual runs)
-    fault_events: list[dict[str, Any]] = field(default_factory=list)
-    path: Path | None = None  # the run directory, when one was written
-
-    def events(self, what: str | None = None, agent: str | None = None) -> list[dict[str, Any]]:
-        """Event records (``{"k": "event", "t", "what", ...}``), optionally of one kind and/or one agent."""
-        return [r for a, recs in self.records.items() if agent in (None, a) for r in recs
-                if r.get("k") == "event" and what in (None, r.get("what"))]
-
-    def stats(self, agent: str) -> dict[str, Any]:
-        """The last ``stats`` record of ``agent`` (sent, received, rejected, stale, overwritten, ...)."""
-        return next((r for r in reversed(self.records[agent]) if r.get("k") == "stats"), {})
-
-
-def resolve_faults(scenario: Scenario, faults: FaultModel | Mapping[str, Any] | None) -> FaultModel | None:
-    """A :class:`FaultModel` from a model, a ``[network]``-style dict, or ``None`` (the scenario's own)."""
-    if faults is None or isinstance(faults, FaultModel):
-        return faults
-    return parse_network(faults, agents=scenario.agent_ids, source=f"{scenario.name} (test faults)")
-
-
-def run(scenario: str | Scenario, *, faults: FaultModel | Mapping[str, Any] | None = None, virtual: bool = True,
-        duration: float | None = None, seed: int = 0, out: Path | None = None) -> RunResult:
-    """Run ``scenario``; in virtual time unless ``virtual=False`` (real processes over Zenoh, needs ``out``).
-
-    A virtual run is analysed in memory (the metrics of ``metrics.json``, no files) unless ``out`` is given,
-    in which case the full run directory is written there as well.
-    """
-    sc = scenario if isinstance(scenario, Scenario) else load(scenario)
-    model = resolve_faults(sc, faults)
-    if not virtual:
-        return _real(sc, model, duration, seed, out)
-    if out is not None:
-        from lftrack.agents.runtime.virtual import run_virtual_to_dir
-
-        metrics = run_virtual_to_dir(sc, out, faults=model, duration=duration, seed=seed, progress=False)
-        return _from_dir(sc, metrics, Path(out))
-    result = simulate_virtual(sc, faults=model, duration=duration, seed=seed, progress=False)
-    ts, metrics = summarize(sc, result.records, duration=result.duration)
-    return RunResult(sc, metrics, ts, result.records, result.fault_statistics, result.fault_events)
-
-
-def _from_dir(sc: Scenario, metrics: dict[str, Any], out: Path) -> RunResult:
-    ts, _ = load_npz(out / "timeseries.npz")
-    records = {p.stem: read_records(p) for p in sorted((out / "agents").glob("*.telemetry"))}
-    return RunResult(sc, metrics, ts, records, path=out)
-
-
-def _real(sc: Scenario, model: FaultModel | None, duration: float | None, seed: int, out: Path | None) -> RunResult:
-    from lftrack.agents.runtime import launch
-
-    run_to_dir = getattr(launch, "run_to_dir", None)
-    if run_to_dir is None:
-        raise NotImplementedError("real runs need lftrack.agents.runtime.launch.run_to_dir, which this lftrack lacks; "
-                                  "use virtual=True")
-    params = inspect.signature(run_to_dir).parameters
-    kwargs: dict[str, Any] = {"duration": duration}
-    if model is not None and not model.is_none:
-        if "faults" not in params:
-            raise NotImplementedError("injected faults in real runs are not supported by "
-                                      "lftrack.agents.runtime.launch.run_to_dir yet; use virtual=True")
-        kwargs["faults"] = model
-    if "seed" in params:
-        kwargs["seed"] = seed
-    if out is None:
-        raise ValueError("a real run writes its run directory: give out=")
-    return _from_dir(sc, run_to_dir(sc, Path(out), **kwargs), Path(out))
 
 
 def tracking_error(result: RunResult, followers: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
+import math
 
 import numpy as np
 import pytest
 
-import lftrack.agents.runtime.launch as launch
-from lftrack.agents.runtime.virtual import run_virtual_to_dir
 from lftrack.agents.testing import RunResult, d_growth, loss_rate, ratio_to_ideal, tail_error
 from lftrack.agents.testing.plugin import LftrackRun
 from lftrack.scenarios import Scenario
@@ -43,19 +40,23 @@ def test_lftrack_run_by_name_keeps_the_run_directory(lftrack_run: LftrackRun) ->
     assert ratio_to_ideal(result) == pytest.approx(ratio_to_ideal(in_memory)) and ratio_to_ideal(result) > 0
 
 
-def test_real_runs_go_through_launch_run_to_dir(lftrack_run: LftrackRun, paper: Scenario,
-                                                monkeypatch: pytest.MonkeyPatch) -> None:
-    calls: list[dict[str, Any]] = []
+@pytest.mark.integration
+def test_real_runs_apply_the_faults_in_the_agents(lftrack_run: LftrackRun, paper: Scenario) -> None:
+    """``virtual=False`` with ``faults``: the agent processes' own fault layer drops 30% of every link."""
+    result = lftrack_run(paper, virtual=False, duration=3.0, faults={"default": {"loss": 0.3}})
+    assert result.path is not None and (result.path / "metrics.json").is_file()
+    links = result.metrics["network"]["links"]
+    assert set(links) == {f"{a}->{b}" for a in paper.agent_ids for b in paper.agent_ids
+                          if b in _targets(paper, a)}
+    sent = sum(link["sent"] for link in links.values())
+    lost = sum(link["lost"] for link in links.values())
+    assert sent > 500  # at any load the agents tick and publish
+    assert abs(lost / sent - 0.3) < 4 * math.sqrt(0.21 / sent), (lost, sent)  # binomial, 4 sigma
+    assert result.events("fault")  # every injected loss is an event in the agent's record
 
-    def fake_run_to_dir(scenario: Scenario, out: Path, *, duration: float | None = None) -> dict[str, Any]:
-        calls.append({"scenario": scenario, "out": out, "duration": duration})
-        return run_virtual_to_dir(scenario, out, duration=duration, faults=FaultModel.none(), progress=False)
 
-    monkeypatch.setattr(launch, "run_to_dir", fake_run_to_dir)
-    result = lftrack_run(paper, virtual=False, duration=1.0)
-    assert calls[0]["scenario"] is paper and calls[0]["duration"] == 1.0 and result.path == calls[0]["out"]
-    with pytest.raises(NotImplementedError, match="faults in real runs"):
-        lftrack_run(paper, virtual=False, faults={"default": {"loss": 0.1}})
-    monkeypatch.delattr(launch, "run_to_dir")
-    with pytest.raises(NotImplementedError, match="run_to_dir"):
-        lftrack_run(paper, virtual=False)
+def _targets(sc: Scenario, agent: str) -> set[str]:
+    g = sc.graph
+    if agent == "leader":
+        return {f for f, b in zip(g.ids, g.b, strict=True) if b > 0}
+    return {g.ids[j] for j in g.neighbours(g.ids.index(agent))}
