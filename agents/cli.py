@@ -117,10 +117,12 @@ def cmd_compose(args: argparse.Namespace) -> int:
     from lftrack.agents.compose import compose_file
 
     out = Path(args.out) if args.out else None
-    text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out)
+    text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out,
+                        pythonpath=args.pythonpath)
     if out is None:
         sys.stdout.write(text)
     else:
+        out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
         print(f"wrote {out}", file=sys.stderr)
     return 0
@@ -169,6 +171,12 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 def _bound(text: str) -> float | None:
     return None if text.lower() == "none" else _positive(text)
+
+
+def _folder(text: str) -> str:
+    if not Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"no such folder: {text!r}")
+    return text
 
 
 def _positive(text: str) -> float:
@@ -250,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=_positive, help="default simulated seconds per wall second (LFTRACK_SPEED)")
     p.add_argument("--image", default="lftrack:latest", help="default image of the services (LFTRACK_IMAGE)")
     p.add_argument("--out", help="write the file here instead of printing it")
+    p.add_argument("--pythonpath", type=_folder, help="folder of algorithm plug-ins the scenario names (module:NAME): "
+                   "mounted read-only into every container and put on PYTHONPATH")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")

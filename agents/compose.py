@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import sys
 from pathlib import Path
 
 from lftrack import scenarios
@@ -33,6 +34,7 @@ DEFAULT_IMAGE = "lftrack:latest"
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # the zenoh version of eclipse-zenoh in pyproject.toml
 PORT = 7447
 TELEMETRY = "/runs/telemetry"  # inside the volume mounted on /runs (owned by the image's user)
+PLUGINS = "/plugins"  # where --pythonpath is mounted in every container
 
 _PLAIN = re.compile(r"[A-Za-z/_.-][A-Za-z0-9_./-]*")
 _YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "~"}
@@ -105,17 +107,22 @@ def _block(script: str, indent: int) -> str:
 
 
 def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed: float | None = None,
-           image: str = DEFAULT_IMAGE, scenario_mount: str | None = None) -> str:
+           image: str = DEFAULT_IMAGE, scenario_mount: str | None = None, plugins: str | None = None) -> str:
     """The compose file of ``scenario``; agents load it as ``scenario_ref`` (a shipped name, or a path
-    inside the containers that ``scenario_mount`` ("host:container:ro") provides)."""
+    inside the containers that ``scenario_mount`` ("host:container:ro") provides). ``plugins``: a host folder
+    mounted read-only on :data:`PLUGINS` and put on every container's ``PYTHONPATH`` (algorithm plug-ins that a
+    scenario names as ``module:NAME``)."""
     generator = " ".join(["lftrack compose", scenario_mount.split(":")[0] if scenario_mount else scenario_ref,
                           *(["--run", run] if run != "compose" else []), *(["--speed", _fmt(speed)] if speed else []),
-                          *(["--image", image] if image != DEFAULT_IMAGE else [])])
+                          *(["--image", image] if image != DEFAULT_IMAGE else []),
+                          *(["--pythonpath", plugins] if plugins else [])])
     speed = speed or scenario.runtime.speed
     agents = scenario.agent_ids
     dials = mesh(scenario, {a: f"tcp/{a}:{PORT}" for a in agents})
     deps = {a: [e.split("/")[1].split(":")[0] for e in dials[a]] for a in agents}
-    mounts = ["telemetry:/runs"] + ([scenario_mount] if scenario_mount else [])
+    mounts = (["telemetry:/runs"] + ([scenario_mount] if scenario_mount else [])
+              + ([f"{plugins}:{PLUGINS}:ro"] if plugins else []))
+    pythonpath = [f"    PYTHONPATH: {PLUGINS}"] if plugins else []
     head = [
         f"# lftrack: scenario {scenario.name} as one container per agent ({', '.join(agents)}) plus the",
         "# collector that coordinates the run and writes the run directory.",
@@ -150,6 +157,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "    - lftrack-agent",
         "  environment:",
         f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        *pythonpath,
         "  volumes:",
         *[f"    - {_q(m)}" for m in mounts],
         "  healthcheck:",
@@ -196,6 +204,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "    command: " + _flow(cmd, 13),
         "    environment:",
         f"      LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        *["  " + line for line in pythonpath],
         "    volumes:",
         *[f"      - {_q(m)}" for m in ["telemetry:/runs:ro", *mounts[1:], "${LFTRACK_RUN_DIR:-./runs/compose}:/out"]],
         "    depends_on:",
@@ -217,16 +226,26 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
 
 
 def compose_file(name_or_path: str, *, run: str = "compose", speed: float | None = None,
-                 image: str = DEFAULT_IMAGE, out: Path | None = None) -> str:
-    """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder)."""
+                 image: str = DEFAULT_IMAGE, out: Path | None = None, pythonpath: str | Path | None = None) -> str:
+    """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder);
+    ``pythonpath``: a folder of algorithm plug-ins, bind-mounted the same way and put on ``PYTHONPATH``."""
+    base = (out.parent if out else Path.cwd()).resolve()
+
+    def relative(path: Path) -> str:
+        host = os.path.relpath(path.resolve(), base)
+        return host if host.startswith(("/", ".")) else f"./{host}"
+
+    plugins = None
+    if pythonpath is not None:
+        if not Path(pythonpath).is_dir():
+            raise ValueError(f"--pythonpath {pythonpath}: no such folder")
+        plugins = relative(Path(pythonpath))
+        sys.path.insert(0, str(Path(pythonpath).resolve()))  # so the scenario's plug-in loads here too
     scenario = scenarios.load(name_or_path)
     path = scenarios.resolve(name_or_path).resolve()
     shipped = {p.resolve(): name for name, p in scenarios.shipped().items()}
     if path in shipped:
-        return render(scenario, scenario_ref=shipped[path], run=run, speed=speed, image=image)
-    base = (out.parent if out else Path.cwd()).resolve()
-    host = os.path.relpath(path, base)
-    host = host if host.startswith(("/", ".")) else f"./{host}"
+        return render(scenario, scenario_ref=shipped[path], run=run, speed=speed, image=image, plugins=plugins)
     inside = f"/scenario/{path.name}"
     return render(scenario, scenario_ref=inside, run=run, speed=speed, image=image,
-                  scenario_mount=f"{host}:{inside}:ro")
+                  scenario_mount=f"{relative(path)}:{inside}:ro", plugins=plugins)

@@ -22,7 +22,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO / "docker-compose.yml"
 IMAGE = os.environ.get("LFTRACK_IMAGE", "lftrack:latest")
-PACKAGES = ("agents", "transport", "scenarios")  # what the image installs from the checkout
+PACKAGES = ("agents", "transport", "scenarios")  # installed as lftrack.agents, ... (the checkout's folders)
 
 def unavailable(reason: str) -> None:
     """Skip outside CI; under ``CI=true`` a missing resource is a failure."""
@@ -40,7 +40,9 @@ def run(*args: str, timeout: float = 60.0, env: dict[str, str] | None = None,
 def image_mismatch(image: str) -> str | None:
     """Why ``image`` does not run this checkout's code (None: every installed source file is the same)."""
     script = ("import hashlib, importlib.util, pathlib\n"
-              "root = pathlib.Path(importlib.util.find_spec('agents').origin).parents[1]\n"
+              "root = pathlib.Path(importlib.util.find_spec('lftrack').origin).parent\n"
+              "for p in sorted(root.glob('*.py')):\n"
+              "    print('lftrack/' + p.name, hashlib.sha256(p.read_bytes()).hexdigest())\n"
               f"for pkg in {PACKAGES!r}:\n"
               "    for p in sorted((root / pkg).rglob('*')):\n"
               "        if p.suffix in ('.py', '.toml'):\n"
@@ -56,7 +58,7 @@ def image_mismatch(image: str) -> str | None:
         here = REPO / rel
         if not here.exists() or hashlib.sha256(here.read_bytes()).hexdigest() != digest:
             return f"{image} holds another {rel} than this checkout"
-    for pkg in PACKAGES:
+    for pkg in ("lftrack", *PACKAGES):
         for here in (REPO / pkg).rglob("*"):
             packaged = all((d / "__init__.py").exists() for d in here.parents if d.is_relative_to(REPO / pkg))
             rel = str(here.relative_to(REPO))
