@@ -12,7 +12,12 @@ at a fixed lag; the integral term removes it. Name it in a scenario as ``algorit
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import numpy as np
+
 from lftrack.agents.core.algorithm import Algorithm
+from lftrack.agents.core.profiles import Profile
 
 
 def observe(s, leader, b, p):
@@ -29,3 +34,19 @@ PI_CONSENSUS = Algorithm(
     "pi-consensus", order=1, leader_fields=("x0",), shared=("x",), observer_states=("w",),
     observe=observe, rhs=rhs, parameters={"ki": 0.5},
     summary="consensus tracking with integral action (an example plug-in)")
+
+
+@dataclass(frozen=True)
+class Triangle(Profile):
+    """A leader input plug-in: a triangle wave of ``amplitude`` and ``period`` (``kind = "pi_consensus:Triangle"``)."""
+
+    amplitude: float = 1.0
+    period: float = 10.0
+
+    def value(self, t):
+        phase = np.mod(np.asarray(t, dtype=float) / self.period, 1.0)
+        return self.amplitude * (4.0 * np.abs(phase - 0.5) - 1.0)
+
+    def rate(self, t):
+        phase = np.mod(np.asarray(t, dtype=float) / self.period, 1.0)
+        return self.amplitude * 4.0 / self.period * np.sign(phase - 0.5)

@@ -7,8 +7,10 @@ bound ``w`` Assumption ``u0-constraint`` needs). Profiles are built from plain d
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, is_dataclass
+from importlib.metadata import entry_points
 from typing import Any, ClassVar
 
 import numpy as np
@@ -24,6 +26,7 @@ __all__ = [
     "Sine",
     "Step",
     "Sum",
+    "profile_class",
     "profile_from_spec",
     "profile_to_spec",
 ]
@@ -186,14 +189,40 @@ def _field_names(cls: type[Profile]) -> dict[str, str]:
     return {f.name.rstrip("_"): f.name for f in fields(cls)}
 
 
+PROFILE_ENTRY_POINTS = "lftrack.profiles"
+
+
+def _import_profile(ref: str, where: str) -> type[Profile]:
+    module_name, _, attr = ref.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module_name), attr, None)
+    except ImportError as exc:
+        raise ProfileError(f"{where}.kind: cannot import module {module_name!r} ({exc})") from None
+    if not (isinstance(cls, type) and issubclass(cls, Profile) and is_dataclass(cls)):
+        raise ProfileError(f"{where}.kind: {ref} is not a Profile dataclass")
+    return cls
+
+
+def profile_class(kind: Any, where: str = "profile") -> type[Profile]:
+    """The class of ``kind``: a built-in kind, an entry point of group ``lftrack.profiles``, or ``module:Class``
+    (a frozen :class:`Profile` dataclass with float fields; leader inputs are plug-ins like algorithms)."""
+    if isinstance(kind, str) and kind in PROFILE_KINDS:
+        return PROFILE_KINDS[kind]
+    if isinstance(kind, str) and ":" in kind:
+        return _import_profile(kind, where)
+    eps = {ep.name: ep.value for ep in entry_points(group=PROFILE_ENTRY_POINTS)}
+    if isinstance(kind, str) and kind in eps:
+        return _import_profile(eps[kind], where)
+    raise ProfileError(f"{where}.kind: expected one of {sorted({*PROFILE_KINDS, *eps})} or 'module:Class', "
+                       f"got {kind!r}")
+
+
 def profile_from_spec(spec: Mapping[str, Any], where: str = "profile") -> Profile:
     """Build a profile from ``{"kind": ..., <parameters>}``; ``where`` names the place for errors."""
     if not isinstance(spec, Mapping):
         raise ProfileError(f"{where}: expected a table with a 'kind' key, got {spec!r}")
     kind = spec.get("kind")
-    if kind not in PROFILE_KINDS:
-        raise ProfileError(f"{where}.kind: expected one of {sorted(PROFILE_KINDS)}, got {kind!r}")
-    cls = PROFILE_KINDS[kind]
+    cls = profile_class(kind, where)
     names = _field_names(cls)
     unknown = sorted(set(spec) - {"kind"} - set(names))
     if unknown:
@@ -219,7 +248,9 @@ def profile_to_spec(profile: Profile) -> dict[str, Any]:
     """Inverse of :func:`profile_from_spec` (for run records)."""
     if isinstance(profile, Sum):
         return {"kind": "sum", "terms": [profile_to_spec(p) for p in profile.terms]}
-    spec: dict[str, Any] = {"kind": profile.kind}
-    for key, name in _field_names(type(profile)).items():
+    cls = type(profile)
+    kind = profile.kind if PROFILE_KINDS.get(profile.kind) is cls else f"{cls.__module__}:{cls.__qualname__}"
+    spec: dict[str, Any] = {"kind": kind}
+    for key, name in _field_names(cls).items():
         spec[key] = getattr(profile, name)
     return spec

@@ -124,3 +124,21 @@ def test_the_view_carries_stamps_and_ages() -> None:
     assert late and all(age >= 0 for v in seen for age, _ in v.values())
     assert all(v["leader"][1] == 1.0 for v in late)  # b_1 of the paper graph
     assert max(age for v in seen for age, _ in v.values()) > 0  # one tick old: message passing costs a tick
+
+
+def test_a_leader_input_plugin_is_named_like_an_algorithm(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    text = (EXAMPLES / "pi-consensus.toml").read_text()
+    path = tmp_path / "triangle.toml"
+    path.write_text(text.replace('kind = "constant"\nvalue = 0.5',
+                                 'kind = "pi_consensus:Triangle"\namplitude = 2.0\nperiod = 8.0'))
+    sc = scenarios.load(path)
+    (profile,) = sc.leader.profiles
+    assert type(profile).__name__ == "Triangle" and profile.amplitude == 2.0
+    assert sc.leader.u0(2.0)[0] == pytest.approx(0.0) and sc.leader.u0(4.0)[0] == pytest.approx(-2.0)
+    spec = scenarios.scenario_spec(sc)
+    assert spec["leader"]["input"] == {"kind": "pi_consensus:Triangle", "amplitude": 2.0, "period": 8.0}
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('kind = "constant"', 'kind = "numpy:pi"'))
+    with pytest.raises(scenarios.ScenarioError, match=r"leader\.input.*numpy:pi is not a Profile dataclass"):
+        scenarios.load(bad)
