@@ -19,6 +19,12 @@ can be repeated exactly and one link's draws do not depend on the traffic of oth
 duplication draw from separate streams, one draw per message whatever the parameters, so grid cells
 with the same seed share their random numbers.
 
+Delay rule: a message sent at ``t_s`` with delay ``D`` is handed on at ``t_s + D -`` :data:`DELIVERY_LEAD`, so a
+receiver uses it at its first tick at or after ``t_s + D`` (within the lead, 1 ms): a delay of exactly ``m``
+ticks is used after exactly ``m`` ticks (for ticks slower than 1 kHz), never ``m`` or ``m + 1`` by rounding. A
+message is never used at the tick of its own send time (``D = 0`` and ``D`` of one tick both cost one tick).
+Real runs add the network's own latency on top, which the lead also absorbs while it is below 1 ms (simulated).
+
 Time bases: delays, windows and event stamps are simulated seconds (``clock()``); ``scheduler`` runs
 in its own base and ``time_scale`` converts (scheduler seconds per simulated second: ``1`` for the
 virtual runner, ``1 / speed`` for an asyncio loop running at ``speed``).
@@ -54,6 +60,7 @@ from lftrack.transport.errors import ClosedTransportError, InvalidKeyError
 from lftrack.transport.keys import parse_data_key
 
 __all__ = [
+    "DELIVERY_LEAD",
     "Bernoulli",
     "Constant",
     "Crash",
@@ -74,6 +81,7 @@ __all__ = [
 ]
 
 EventSink = Callable[[dict[str, Any]], None]
+DELIVERY_LEAD = 1e-3  # simulated s: a delayed copy is handed on this much before t_s + D (see the delay rule)
 
 
 @dataclass(slots=True)
@@ -135,10 +143,11 @@ class FaultyTransport:
             self.inner.publish(key, payload)
             return
         for delay in self.injector.plan(*info.link):
-            if delay <= 0.0:
+            wait = delay - DELIVERY_LEAD
+            if wait <= 0.0:
                 self.inner.publish(key, payload)
             else:
-                self.scheduler.call_later(delay * self._scale, partial(self._forward, info.link, key, payload))
+                self.scheduler.call_later(wait * self._scale, partial(self._forward, info.link, key, payload))
 
     def _forward(self, link: tuple[str, str], key: str, payload: bytes) -> None:
         try:

@@ -6,11 +6,13 @@ import math
 from typing import Any
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lftrack.agents.runtime.virtual import VirtualScheduler
 from lftrack.transport.faults import (
+    DELIVERY_LEAD,
     Bernoulli,
     Constant,
     FaultInjector,
@@ -151,7 +153,9 @@ def test_faulty_transport_delays_on_the_scheduler_and_passes_non_data_keys() -> 
     cut.publish("lftrack/r/control/start", b"control")  # not a data key: untouched by loss and partitions
     cut.declare_token(alive_key("r", "leader"))
     sched.run_until(10.0)
-    assert got == [(0.0, "lftrack/r/control/start"), (0.5, data_key("r", "f3", "f1"))]
+    # handed on DELIVERY_LEAD (simulated) before t_s + D: at the time scale 2, 2 ms of scheduler time early
+    late = (pytest.approx(0.5 - 2 * DELIVERY_LEAD), data_key("r", "f3", "f1"))
+    assert got == [(0.0, "lftrack/r/control/start"), late]
     assert tokens == [(alive_key("r", "leader"), True)]
     assert sender.fault_statistics().lost == 1 and cut.fault_statistics().partitioned == 1
     # statistics() counts what was offered (the Transport contract); the inner transport saw what got through

@@ -68,7 +68,8 @@ def test_tracking_error_grows_with_delay_and_stays_bounded(paper: Scenario, clea
     for delay in (0.05, 0.2):
         result = run(paper, faults=FaultModel(default=LinkFaults(delay=Constant(delay))), duration=40.0)
         tails[delay] = tail_error(result)
-        assert result.metrics["network"]["message_age_s"]["p50"] == pytest.approx(delay + 0.01, abs=1e-6)
+        # the delay rule: a delay of exactly m ticks is used after exactly m ticks (it was m + 1 by rounding)
+        assert result.metrics["network"]["message_age_s"]["p50"] == pytest.approx(delay, abs=1e-6)
         # bounded: the last 10 s are no worse than the 10 s before (no growing oscillation)
         assert window_error(result, 30, 40).max() < 1.1 * window_error(result, 20, 30).max()
     assert tails[0.0] < tails[0.05] < tails[0.2] < 2.5  # measured 0.45 < 1.16 < 1.80
