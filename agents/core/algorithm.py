@@ -18,6 +18,10 @@ reference simulator, where ``nbr[q] = L @ Q``. Nothing here does I/O, reads a cl
     ``shared`` are what the follower publishes to its neighbours.
 ``rhs(s, obs, nbr, leader, b, p[, view=...]) -> (ds, u)``
     The time derivative of every state entry and the control ``u_i``.
+``refresh(s, view, now, p) -> changes`` (optional)
+    A discrete update at every tick, before ``observe``, from the per-sender view (held values such as a
+    relayed copy of the leader; ``now`` is the agent's clock). The reference simulator applies it at every
+    step with the ideal view (every value fresh, information one hop per step).
 
 Everything else — the wire fields, the telemetry and time-series names, the plotted panels and the
 estimation errors in the metrics — is read from the declaration, so a new algorithm is one module.
@@ -33,16 +37,17 @@ import numpy as np
 
 from lftrack.agents.core.params import Params
 
-__all__ = ["Algorithm", "AlgorithmError", "Array", "NeighbourEntry", "State"]
+__all__ = ["LEADER_SIGNALS", "Algorithm", "AlgorithmError", "Array", "NeighbourEntry", "State"]
 
 Array = np.ndarray
 State = dict[str, Array]
 Leader = Mapping[str, Array]
 Observe = Callable[[Mapping[str, Array], Leader, Any, Params], State]
 Rhs = Callable[..., tuple[State, Array]]
+Refresh = Callable[[Mapping[str, Array], Mapping[str, "NeighbourEntry"], float, Params], State]
 
 _PLANT = {1: ("x",), 2: ("x", "v")}
-_LEADER_SIGNALS = ("x0", "u0", "v0")
+LEADER_SIGNALS = ("x0", "u0", "v0", "du0")  # du0 = du0/dt, for designs that extrapolate the leader
 
 
 class AlgorithmError(ValueError):
@@ -87,14 +92,15 @@ class Algorithm:
     parameters: Mapping[str, float] = field(default_factory=_frozen)
     recorded: tuple[str, ...] = ()
     neighbour_view: bool = False  # rhs also gets view= (per-sender values, stamps, ages)
+    refresh: Refresh | None = None  # discrete update at every tick from the view (see the module docstring)
 
     def __post_init__(self) -> None:
         if self.order not in _PLANT:
             raise AlgorithmError(f"algorithm {self.name!r}: order must be 1 or 2, got {self.order!r}")
-        unknown = [q for q in self.leader_fields if q not in _LEADER_SIGNALS]
+        unknown = [q for q in self.leader_fields if q not in LEADER_SIGNALS]
         if unknown:
             raise AlgorithmError(f"algorithm {self.name!r}: leader_fields {unknown} are not leader signals "
-                                 f"{list(_LEADER_SIGNALS)}")
+                                 f"{list(LEADER_SIGNALS)}")
         if not self.shared and not self.leader_fields:
             raise AlgorithmError(f"algorithm {self.name!r} exchanges nothing (no shared or leader fields)")
         clash = set(self.parameters) & set(Params.COMMON)
@@ -119,7 +125,8 @@ class Algorithm:
         return {"name": self.name, "order": self.order, "leader_fields": list(self.leader_fields),
                 "shared": list(self.shared), "states": list(self.states), "recorded": list(self.recorded),
                 "estimates": dict(self.estimates), "parameters": dict(self.parameters),
-                "neighbour_view": self.neighbour_view, "summary": self.summary, "equations": list(self.equations)}
+                "neighbour_view": self.neighbour_view, "refresh": self.refresh is not None, "summary": self.summary,
+                "equations": list(self.equations)}
 
     def initial_state(self, x: Array, v: Array | None, p: Params) -> State:
         """Plant at ``x`` (``v``), every observer state zero except ``d = d0`` (the scenario's choice)."""

@@ -62,6 +62,8 @@ class LeaderModel:
         """Leader dynamics driven by its input ``u0`` (shape ``(dim,)``)."""
         return {"x": u0} if self.order == 1 else {"x": s["v"], "v": u0}
 
-    def view(self, s: Mapping[str, np.ndarray], u0: np.ndarray) -> dict[str, np.ndarray]:
-        """What the leader can send: ``x0``, ``u0`` and its velocity ``v0`` (``= u0`` in first order)."""
-        return {"x0": s["x"], "u0": u0, "v0": s["v"] if self.order == 2 else u0}
+    def view(self, s: Mapping[str, np.ndarray], u0: np.ndarray, du0: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """What the leader can send: ``x0``, ``u0``, its velocity ``v0`` (``= u0`` in first order) and ``du0``
+        (``du0/dt``, zero unless given)."""
+        return {"x0": s["x"], "u0": u0, "v0": s["v"] if self.order == 2 else u0,
+                "du0": np.zeros_like(u0) if du0 is None else du0}

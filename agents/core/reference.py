@@ -17,7 +17,7 @@ from lftrack.agents.core.graph import Graph
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 
-__all__ = ["METHODS", "Problem", "derivatives", "laplacian_operator", "simulate"]
+__all__ = ["METHODS", "Problem", "derivatives", "laplacian_operator", "refresh_all", "simulate"]
 
 METHODS = ("euler", "rk4")
 DENSE_BELOW = 256  # below this many followers a dense L @ Q beats CSR
@@ -63,19 +63,41 @@ def derivatives(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np
     return {"f": df, "l": problem.leader.rhs(y["l"], u0)}, obs, u, leader
 
 
+def _ideal_views(problem: Problem, obs: State, leader: Mapping[str, np.ndarray],
+                 t: float) -> list[dict[str, NeighbourEntry]]:
+    """Per follower, the per-sender view of the ideal graph: every neighbour's current value, age 0."""
+    alg, g = problem.algorithm, problem.graph
+    views = []
+    for i in range(g.n):
+        view = {g.ids[j]: NeighbourEntry({q: obs[q][j] for q in alg.shared}, t, 0.0, w)
+                for j, w in g.neighbours(i).items()}
+        if g.b[i] > 0:
+            view["leader"] = NeighbourEntry({q: leader[q] for q in alg.leader_fields}, t, 0.0, float(g.b[i]))
+        views.append(view)
+    return views
+
+
 def _rhs_with_views(problem: Problem, obs: State, nbr: State, leader: Mapping[str, np.ndarray], b: np.ndarray,
                     p: Params, f: State) -> tuple[State, np.ndarray]:
     """An algorithm that reads per-neighbour views: follower by follower, every value fresh (age 0)."""
-    alg, g = problem.algorithm, problem.graph
-    parts: list[tuple[State, np.ndarray]] = []
-    for i in range(g.n):
-        view = {g.ids[j]: NeighbourEntry({q: obs[q][j] for q in alg.shared}, 0.0, 0.0, w)
-                for j, w in g.neighbours(i).items()}
-        if g.b[i] > 0:
-            view["leader"] = NeighbourEntry({q: leader[q] for q in alg.leader_fields}, 0.0, 0.0, float(g.b[i]))
-        parts.append(alg.rhs({k: v[i] for k, v in f.items()}, {k: v[i] for k, v in obs.items()},
-                             {k: v[i] for k, v in nbr.items()}, leader, float(b[i, 0]), p.for_follower(i), view=view))
+    alg = problem.algorithm
+    parts = [alg.rhs({k: v[i] for k, v in f.items()}, {k: v[i] for k, v in obs.items()},
+                     {k: v[i] for k, v in nbr.items()}, leader, float(b[i, 0]), p.for_follower(i), view=view)
+             for i, view in enumerate(_ideal_views(problem, obs, leader, 0.0))]
     return {k: np.stack([d[k] for d, _ in parts]) for k in parts[0][0]}, np.stack([u for _, u in parts])
+
+
+def refresh_all(problem: Problem, p: Params, y: Mapping[str, State], t: float) -> State:
+    """Every follower's :attr:`Algorithm.refresh` at time ``t`` on the ideal graph (from the current values of
+    its neighbours and the leader: information moves one hop per step)."""
+    alg, lm = problem.algorithm, problem.leader
+    leader = lm.view(y["l"], lm.u0(t), lm.u0_rate(t))
+    obs = alg.observe(y["f"], leader, problem.graph.b.reshape(-1, 1), p)
+    new = {k: v.copy() for k, v in y["f"].items()}
+    for i, view in enumerate(_ideal_views(problem, obs, leader, t)):
+        for k, v in alg.refresh({k: v[i] for k, v in y["f"].items()}, view, t, p.for_follower(i)).items():  # type: ignore[misc]
+            new[k][i] = v
+    return new
 
 
 def laplacian_operator(graph: Graph, dense_below: int | None = None) -> Laplacian:
@@ -131,7 +153,10 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
     recorded = problem.algorithm.recorded
     out: dict[str, np.ndarray] = {}
     n_rec, row = len(rec_steps), 0
+    refresh = problem.algorithm.refresh is not None
     for k in range(steps + 1):
+        if refresh:
+            y = {"f": refresh_all(problem, p, y, k * dt), "l": y["l"]}
         dy, obs, u, leader = derivatives(problem, L, b, p, u0_half[2 * k], y)
         if k == rec_steps[row]:
             values = {**y["f"], **obs, "u": u, **{f"{q}_l": leader[q] for q in ("x0", "v0", "u0")}}

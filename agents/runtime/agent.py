@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import numpy as np
 
-from lftrack.agents.core.algorithm import Algorithm, NeighbourEntry, State
+from lftrack.agents.core.algorithm import LEADER_SIGNALS, Algorithm, NeighbourEntry, State
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 from lftrack.transport.errors import WireError
@@ -191,11 +191,13 @@ class FollowerCore:
         alg, p = self.algorithm, self.params
         if self.max_age is not None:
             self._expire(now)
+        if alg.refresh is not None:
+            self.state = {**self.state, **alg.refresh(self.state, self.view(now), now, p)}
         leader_msg = self.mailbox.get("leader") if self.b > 0 else None
         zero = np.zeros_like(self.state["x"])
-        leader = {q: leader_msg.values.get(q, zero) for q in ("x0", "u0", "v0")} if leader_msg else {}
+        leader = {q: leader_msg.values.get(q, zero) for q in LEADER_SIGNALS} if leader_msg else {}
         b = self.b if leader_msg is not None else 0.0
-        leader = leader or {"x0": zero, "u0": zero, "v0": zero}
+        leader = leader or dict.fromkeys(LEADER_SIGNALS, zero)
         obs = alg.observe(self.state, leader, b, p)
         nbr = {q: zero.copy() for q in alg.shared}
         for j, a_ij in self.neighbours.items():
@@ -257,7 +259,7 @@ class LeaderCore:
         self.state = self._step.advance(self.state, now)
         u0 = self.model.u0(now)
         self._step.rate = self.model.rhs(self.state, u0)
-        self.last = self.model.view(self.state, u0)
+        self.last = self.model.view(self.state, u0, self.model.u0_rate(now) if "du0" in self.fields else None)
         if not math.isfinite(sum(float(v.sum()) for v in self.last.values())):
             raise DivergedError(f"leader: non-finite state at t = {now:g}")
         values = {q: self.last[q] for q in self.fields}

@@ -65,8 +65,9 @@ def test_the_launcher_runs_agent_command(spy: Spy, tmp_path: Path, monkeypatch: 
 
     monkeypatch.setattr(asyncio, "create_subprocess_exec", exec_)
     (tmp_path / "logs").mkdir()
-    asyncio.run(launch._spawn(SCENARIO, "f1", run="r1", listen="tcp/127.0.0.1:7001", out=tmp_path,
-                              connect=["tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"], speed=2.0, duration=30.0))
+    asyncio.run(launch._spawn(Path(SCENARIO.source), "f1", run="r1", listen="tcp/127.0.0.1:7001", out=tmp_path,
+                              connect=["tcp/127.0.0.1:7002", "tcp/127.0.0.1:7003"], speed=2.0, duration=30.0,
+                              seed=0))
     assert [list(a) for a in started] == [python_command(spy.returned[0])]
     assert started[0][:3] == (sys.executable, "-m", "lftrack")
     assert parsed(list(started[0][3:])) == expected(
@@ -82,8 +83,10 @@ def test_the_netns_lab_runs_agent_command(spy: Spy, tmp_path: Path, monkeypatch:
     lab.spawn_agent("f2", SCENARIO, "r2", tmp_path, ["tcp/10.0.0.2:7447"], speed=4.0, duration=40.0,
                     cfg=["transport/link/tx/lease:5000"])
     assert started == [python_command(spy.returned[0])]
+    # local agents load the scenario as it is (written next to their telemetry), not its original file
     assert parsed(started[0][3:]) == expected(
-        scenario=SCENARIO.source, id="f2", run="r2", out=str(tmp_path / "agents"), listen=["tcp/10.0.0.4:7447"],
+        scenario=str(tmp_path / "agents" / "scenario.json"), id="f2", run="r2", out=str(tmp_path / "agents"),
+        listen=["tcp/10.0.0.4:7447"],
         connect=["tcp/10.0.0.2:7447"], speed=4.0, duration=40.0, cfg=["transport/link/tx/lease:5000"])
 
 

@@ -11,7 +11,7 @@ from lftrack.agents.core.algorithms import ALGORITHMS
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 from lftrack.agents.core.profiles import Sine
-from lftrack.agents.core.reference import Problem, derivatives, laplacian_operator
+from lftrack.agents.core.reference import Problem, derivatives, laplacian_operator, refresh_all
 from lftrack.agents.runtime.agent import FollowerCore
 from lftrack.transport.wire import Message
 
@@ -36,7 +36,13 @@ def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> N
     t0 = 3.7
     u0 = leader.u0(t0)
     p = problem.vector_params()
-    dy, obs, u, view = derivatives(problem, laplacian_operator(graph), graph.b.reshape(-1, 1), p, u0, y)
+    b = graph.b.reshape(-1, 1)
+    sent = leader.view(y["l"], u0, leader.u0_rate(t0))  # what the leader sends (du0 for designs that use it)
+    obs = alg.observe(y["f"], sent, b, p)  # what every follower sends at t0
+    # the reference step: the discrete update (if the algorithm has one) from those values, then the derivative
+    stepped = {"f": refresh_all(problem, p, y, t0), "l": y["l"]} if alg.refresh is not None else y
+    dy, _, u, _ = derivatives(problem, laplacian_operator(graph), b, p, u0, stepped)
+    before = stepped["f"]
     for i, fid in enumerate(graph.ids):
         nbrs = {graph.ids[j]: w for j, w in graph.neighbours(i).items()}
         core = FollowerCore(RUN, fid, alg, params.for_follower(i), graph.b[i], nbrs, np.zeros(dim), np.zeros(dim))
@@ -44,10 +50,10 @@ def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> N
         for j in graph.neighbours(i):
             core.on_message(Message(RUN, graph.ids[j], fid, 0, t0, {q: obs[q][j] for q in alg.shared}), t0)
         if graph.b[i] > 0:
-            core.on_message(Message(RUN, "leader", fid, 0, t0, {q: view[q] for q in alg.leader_fields}), t0)
+            core.on_message(Message(RUN, "leader", fid, 0, t0, {q: sent[q] for q in alg.leader_fields}), t0)
         core.tick(t0)
         np.testing.assert_allclose(core.telemetry()["u"], u[i], rtol=0, atol=1e-12)
         core.tick(t0 + DT)
-        for k, v in y["f"].items():
-            np.testing.assert_allclose(core.state[k], v[i] + DT * dy["f"][k][i], rtol=0, atol=1e-12,
+        for k in y["f"]:
+            np.testing.assert_allclose(core.state[k], before[k][i] + DT * dy["f"][k][i], rtol=0, atol=1e-12,
                                        err_msg=f"{name}: {fid}.{k}")

@@ -37,7 +37,8 @@ VIEW_CONSENSUS = Algorithm("view-consensus", 1, leader_fields=("x0",), shared=("
 
 def test_the_builtins_are_found_in_their_modules() -> None:
     assert sorted(ALGORITHMS) == ["consensus-first-order", "consensus-second-order", "first-order",
-                                  "first-order-simplified", "second-order"]
+                                  "first-order-simplified", "leader-relay", "leader-relay-second-order",
+                                  "second-order"]
     assert all(reference_of(a) == name for name, a in ALGORITHMS.items())
 
 
