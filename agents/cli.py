@@ -90,7 +90,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack.agents.rundir import default_out_dir
     from lftrack.agents.sweep import sweep
 
-    scenario = scenarios.load(args.scenario)
+    scenario = _with_overrides(scenarios.load(args.scenario), args)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
     table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
     grid = table.grid("tail_error")
@@ -101,6 +101,28 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f"ideal graph, same tick: {table.ideal.get('tail_error', float('nan')):.3f}")
     print(f"sweep directory: {out}")
     return 0
+
+
+def _with_overrides(scenario: Any, args: argparse.Namespace) -> Any:
+    """``--algorithm`` and ``--rate`` of ``sweep``: the same scenario with another algorithm or tick rate."""
+    import dataclasses
+
+    from lftrack.agents.core.algorithms import AlgorithmError, get_algorithm
+    from lftrack.scenarios import ScenarioError
+
+    if args.algorithm:
+        try:
+            algorithm = get_algorithm(args.algorithm)
+        except AlgorithmError as exc:
+            raise ScenarioError(scenario.source, "--algorithm", str(exc)) from None
+        if algorithm.order != scenario.algorithm.order:
+            raise ScenarioError(scenario.source, "--algorithm", f"{algorithm.name} is of order {algorithm.order}, "
+                                f"the scenario's plant of order {scenario.algorithm.order}")
+        scenario = dataclasses.replace(scenario, algorithm=algorithm, name=f"{scenario.name}-{algorithm.name}")
+    if args.rate:
+        scenario = dataclasses.replace(scenario, runtime=dataclasses.replace(scenario.runtime, rate_hz=args.rate,
+                                                                             rates={}))
+    return scenario
 
 
 def _floats(text: str) -> list[float]:
@@ -250,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", help="sweep directory (default: runs/<scenario>-sweep-<time>)")
+    p.add_argument("--algorithm", help="run the scenario with this algorithm instead (same order), e.g. leader-relay")
+    p.add_argument("--rate", type=_positive, help="every agent's tick rate, Hz (default: the scenario's)")
     p.set_defaults(handler=cmd_sweep)
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")

@@ -143,3 +143,10 @@ def test_a_leader_input_plugin_is_named_like_an_algorithm(monkeypatch: pytest.Mo
     bad.write_text(text.replace('kind = "constant"', 'kind = "numpy:pi"'))
     with pytest.raises(scenarios.ScenarioError, match=r"leader\.input.*numpy:pi is not a Profile dataclass"):
         scenarios.load(bad)
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_every_builtin_pickles_for_sweep_workers(name: str) -> None:
+    import pickle
+
+    assert pickle.loads(pickle.dumps(ALGORITHMS[name])) == ALGORITHMS[name]

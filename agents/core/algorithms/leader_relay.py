@@ -52,25 +52,35 @@ def _freshest(s: Mapping[str, Array], view: Mapping[str, NeighbourEntry],
     return None if best is None else (best_t, best)
 
 
-def _refresh(order: int) -> Any:
-    names = ("x0", "u0", "du0") if order == 1 else ("x0", "v0", "u0", "du0")
+def _adopt(s: Mapping[str, Array], view: Mapping[str, NeighbourEntry], now: float,
+           names: tuple[str, ...]) -> tuple[float, dict[str, Array], State] | None:
+    found = _freshest(s, view, names)
+    if found is None:
+        return None
+    t0, copy = found
+    new = {**copy, "t0r": np.full_like(s["x"], t0), "heard": np.ones_like(s["x"]),
+           "u0p": copy["u0r"] + copy["du0r"] * (now - t0)}
+    return now - t0, copy, new
 
-    def refresh(s: Mapping[str, Array], view: Mapping[str, NeighbourEntry], now: float, p: Params) -> State:
-        found = _freshest(s, view, names)
-        if found is None:
-            return {}
-        t0, copy = found
-        tau = now - t0
-        u0 = copy["u0r"] + copy["du0r"] * tau
-        new = {**copy, "t0r": np.full_like(s["x"], t0), "heard": np.ones_like(s["x"]), "u0p": u0}
-        if order == 1:
-            new["x0p"] = copy["x0r"] + copy["u0r"] * tau + 0.5 * copy["du0r"] * tau**2
-        else:
-            new["v0p"] = copy["v0r"] + copy["u0r"] * tau + 0.5 * copy["du0r"] * tau**2
-            new["x0p"] = copy["x0r"] + copy["v0r"] * tau + 0.5 * copy["u0r"] * tau**2 + copy["du0r"] * tau**3 / 6
-        return new
 
-    return refresh
+def refresh_first(s: Mapping[str, Array], view: Mapping[str, NeighbourEntry], now: float, p: Params) -> State:
+    """Adopt a fresher leader copy and predict it to ``now`` (module level: algorithms must pickle)."""
+    adopted = _adopt(s, view, now, ("x0", "u0", "du0"))
+    if adopted is None:
+        return {}
+    tau, c, new = adopted
+    new["x0p"] = c["x0r"] + c["u0r"] * tau + 0.5 * c["du0r"] * tau**2
+    return new
+
+
+def refresh_second(s: Mapping[str, Array], view: Mapping[str, NeighbourEntry], now: float, p: Params) -> State:
+    adopted = _adopt(s, view, now, ("x0", "v0", "u0", "du0"))
+    if adopted is None:
+        return {}
+    tau, c, new = adopted
+    new["v0p"] = c["v0r"] + c["u0r"] * tau + 0.5 * c["du0r"] * tau**2
+    new["x0p"] = c["x0r"] + c["v0r"] * tau + 0.5 * c["u0r"] * tau**2 + c["du0r"] * tau**3 / 6
+    return new
 
 
 def observe(s: Mapping[str, Array], leader: Leader, b: Any, p: Params) -> State:
@@ -99,14 +109,14 @@ def rhs_second(s: Mapping[str, Array], obs: Mapping[str, Array], nbr: Mapping[st
 LEADER_RELAY_FIRST_ORDER = Algorithm(
     "leader-relay", 1, leader_fields=("x0", "u0", "du0"), shared=("x0r", "u0r", "du0r", "t0r", "heard"),
     observer_states=("x0p", "u0p", "x0r", "u0r", "du0r", "t0r", "heard"), observe=observe, rhs=rhs_first,
-    refresh=_refresh(1), estimates={"x0_hat": "x0"}, recorded=("x", "u", "x0_hat", "t0r"),
+    refresh=refresh_first, estimates={"x0_hat": "x0"}, recorded=("x", "u", "x0_hat", "t0r"),
     summary="NOT the paper's: relays the freshest leader copy by time stamp and predicts it (shared clock)")
 
 LEADER_RELAY_SECOND_ORDER = Algorithm(
     "leader-relay-second-order", 2, leader_fields=("x0", "v0", "u0", "du0"),
     shared=("x0r", "v0r", "u0r", "du0r", "t0r", "heard"),
     observer_states=("x0p", "v0p", "u0p", "x0r", "v0r", "u0r", "du0r", "t0r", "heard"), observe=observe,
-    rhs=rhs_second, refresh=_refresh(2), estimates={"x0_hat": "x0"}, recorded=("x", "v", "u", "x0_hat", "t0r"),
+    rhs=rhs_second, refresh=refresh_second, estimates={"x0_hat": "x0"}, recorded=("x", "v", "u", "x0_hat", "t0r"),
     summary="NOT the paper's: relayed, predicted leader copy (shared clock), measured own velocity")
 
 ALGORITHMS = (LEADER_RELAY_FIRST_ORDER, LEADER_RELAY_SECOND_ORDER)
