@@ -30,6 +30,9 @@ def test_the_only_top_level_name_is_lftrack(wheel: zipfile.ZipFile) -> None:
     entry_points = wheel.read(f"{info}/entry_points.txt").decode()
     assert "lftrack = lftrack.agents.cli:main" in entry_points
     assert "lftrack = lftrack.agents.testing.plugin" in entry_points
+    import lftrack
+
+    assert f"Version: {lftrack.__version__}" in wheel.read(f"{info}/METADATA").decode()  # one version, one place
 
 
 def test_the_wheel_holds_the_packages_and_the_shipped_scenarios(wheel: zipfile.ZipFile) -> None:
