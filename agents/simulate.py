@@ -24,15 +24,21 @@ def run_meta(scenario: Scenario, *, dt: float, method: str, duration: float, kin
 
 
 def ideal_run(scenario: Scenario, *, dt: float | None = None, method: str | None = None,
-              duration: float | None = None, record_dt: float | None = None,
-              label: str = "ideal") -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Run the reference simulator with the scenario's settings unless overridden."""
+              duration: float | None = None, record_dt: float | None = None, label: str = "ideal",
+              discretization: str | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Run the reference simulator with the scenario's settings unless overridden.
+
+    An Euler run (the ideal run "of the same tick" of every distributed run) takes the sgn terms as the agents
+    do, ``[runtime] discretization``, unless ``discretization`` says otherwise; RK4 is always explicit.
+    """
     sim = scenario.simulation
     sim = replace(sim, dt=dt or sim.dt, method=method or sim.method, record_dt=record_dt or sim.record_dt)
     T = duration or scenario.duration
+    if discretization is None:
+        discretization = scenario.runtime.discretization if sim.method == "euler" else "explicit"
     with Progress(T, label) as bar:
         ts = simulate(scenario.problem(), duration=T, dt=sim.dt, method=sim.method, record_dt=sim.record_dt,
-                      progress=bar.update)
+                      progress=bar.update, discretization=discretization)
     return ts, run_meta(scenario, dt=sim.dt, method=sim.method, duration=T, kind="ideal")
 
 

@@ -31,7 +31,8 @@ def scenario_spec(scenario: Scenario) -> dict[str, Any]:
                               "tau": np.asarray(p.tau, dtype=float).ravel().tolist() if np.ndim(p.tau) else p.tau}
     if p.remedy.kind != "none":
         params["remedy"] = {"kind": p.remedy.kind, "width": p.remedy.width, "leak": p.remedy.leak}
-    runtime: dict[str, Any] = {"rate_hz": rt.rate_hz, "rates": dict(rt.rates), "jitter": rt.jitter, "speed": rt.speed}
+    runtime: dict[str, Any] = {"rate_hz": rt.rate_hz, "rates": dict(rt.rates), "jitter": rt.jitter, "speed": rt.speed,
+                               "discretization": rt.discretization}
     if rt.max_age is not None:
         runtime["max_age"] = rt.max_age
     profiles = [profile_to_spec(pr) for pr in scenario.leader.profiles]

@@ -17,6 +17,7 @@ import numpy as np
 
 from lftrack.agents.core import graph as graphs
 from lftrack.agents.core.algorithms import Algorithm, AlgorithmError, get_algorithm
+from lftrack.agents.core.discrete import DEFAULT_DISCRETIZATION, DISCRETIZATIONS
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import REMEDIES, Params, Remedy
 from lftrack.agents.core.profiles import ProfileError, profile_from_spec
@@ -41,13 +42,18 @@ class SimulationSettings:
 
 @dataclass(frozen=True)
 class RuntimeSettings:
-    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period)."""
+    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period).
+
+    ``discretization``: the agents' (and the same-tick Euler reference's) step of the sgn terms,
+    ``"implicit"`` (default, :mod:`lftrack.agents.core.discrete`) or ``"explicit"`` (as printed).
+    """
 
     rate_hz: float = 100.0
     rates: dict[str, float] = field(default_factory=dict)
     jitter: float = 0.0
     speed: float = 1.0
     max_age: float | None = None  # opt-in: ignore a neighbour's value older than this (simulated s)
+    discretization: str = DEFAULT_DISCRETIZATION
 
     def rate_of(self, agent: str) -> float:
         return self.rates.get(agent, self.rate_hz)
@@ -249,7 +255,7 @@ def _simulation(t: Table) -> SimulationSettings:
 
 
 def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
-    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed", "max_age"})
+    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed", "max_age", "discretization"})
     rates_t = t.table("rates")
     rates_t.refuse_unknown({"leader", *ids})
     rates = {k: rates_t.number(k, positive=True) for k in rates_t.data}
@@ -258,4 +264,5 @@ def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
         raise t.error("jitter", f"tick jitter is a fraction of the period in [0, 1), got {jitter}")
     max_age = t.number("max_age", positive=True) if t.has("max_age") else None
     return RuntimeSettings(t.number("rate_hz", 100.0, positive=True), rates, jitter,
-                           t.number("speed", 1.0, positive=True), max_age)
+                           t.number("speed", 1.0, positive=True), max_age,
+                           t.string("discretization", DEFAULT_DISCRETIZATION, choices=DISCRETIZATIONS))

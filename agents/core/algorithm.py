@@ -17,7 +17,19 @@ reference simulator, where ``nbr[q] = L @ Q``. Nothing here does I/O, reads a cl
     The estimates that are algebraic in the state (``u0_hat = z + b l x0`` …); the ones named in
     ``shared`` are what the follower publishes to its neighbours.
 ``rhs(s, obs, nbr, leader, b, p[, view=...]) -> (ds, u)``
-    The time derivative of every state entry and the control ``u_i``.
+    The time derivative of every state entry and the control ``u_i``: the equations as printed.
+
+Two optional hooks (an algorithm without them still runs everywhere):
+
+``discrete_step(s, obs, nbr, leader, b, p, step, ds) -> s_next``
+    The state after one step of length ``step.h`` (:class:`~lftrack.agents.core.discrete.Step`) with the
+    inputs held, for ``discretization = "implicit"``; ``ds`` is ``rhs``'s derivative at ``s`` (given, so it
+    is not computed twice). The built-ins take their ``sgn`` terms implicitly
+    (:mod:`lftrack.agents.core.discrete`). Without it every discretization is explicit Euler with ``rhs``.
+``rebase(s, leader_old, b_old, leader_new, b_new, p) -> s``
+    The state after the leader values in use change from ``(leader_old, b_old)`` to ``(leader_new,
+    b_new)`` — the leader first heard, lost (``runtime.max_age``, a restart) or heard again; one of the two
+    ``b`` is 0 — such that the observations (``observe``) do not jump. Without it they may.
 
 Everything else — the wire fields, the telemetry and time-series names, the plotted panels and the
 estimation errors in the metrics — is read from the declaration, so a new algorithm is one module.
@@ -31,6 +43,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from lftrack.agents.core.discrete import Step
 from lftrack.agents.core.params import Params
 
 __all__ = ["Algorithm", "AlgorithmError", "Array", "NeighbourEntry", "State"]
@@ -40,6 +53,9 @@ State = dict[str, Array]
 Leader = Mapping[str, Array]
 Observe = Callable[[Mapping[str, Array], Leader, Any, Params], State]
 Rhs = Callable[..., tuple[State, Array]]
+DiscreteStep = Callable[[Mapping[str, Array], Mapping[str, Array], Mapping[str, Array], Leader, Any, Params, Step,
+                         Mapping[str, Array]], State]
+Rebase = Callable[[Mapping[str, Array], Leader, Any, Leader, Any, Params], State]
 
 _PLANT = {1: ("x",), 2: ("x", "v")}
 _LEADER_SIGNALS = ("x0", "u0", "v0")
@@ -87,6 +103,8 @@ class Algorithm:
     parameters: Mapping[str, float] = field(default_factory=_frozen)
     recorded: tuple[str, ...] = ()
     neighbour_view: bool = False  # rhs also gets view= (per-sender values, stamps, ages)
+    discrete_step: DiscreteStep | None = None  # the implicit step (see the module docstring)
+    rebase: Rebase | None = None  # keeps the observations continuous when the leader values in use change
 
     def __post_init__(self) -> None:
         if self.order not in _PLANT:
@@ -97,6 +115,9 @@ class Algorithm:
                                  f"{list(_LEADER_SIGNALS)}")
         if not self.shared and not self.leader_fields:
             raise AlgorithmError(f"algorithm {self.name!r} exchanges nothing (no shared or leader fields)")
+        if self.neighbour_view and self.discrete_step is not None:
+            raise AlgorithmError(f"algorithm {self.name!r}: discrete_step does not get the per-neighbour view; "
+                                 "declare one of neighbour_view and discrete_step")
         clash = set(self.parameters) & set(Params.COMMON)
         if clash:
             raise AlgorithmError(f"algorithm {self.name!r}: parameters {sorted(clash)} clash with the common gains")
@@ -119,7 +140,17 @@ class Algorithm:
         return {"name": self.name, "order": self.order, "leader_fields": list(self.leader_fields),
                 "shared": list(self.shared), "states": list(self.states), "recorded": list(self.recorded),
                 "estimates": dict(self.estimates), "parameters": dict(self.parameters),
-                "neighbour_view": self.neighbour_view, "summary": self.summary, "equations": list(self.equations)}
+                "neighbour_view": self.neighbour_view, "implicit_step": self.discrete_step is not None,
+                "summary": self.summary, "equations": list(self.equations)}
+
+    def advance(self, s: Mapping[str, Array], obs: Mapping[str, Array], nbr: Mapping[str, Array], leader: Leader,
+                b: Any, p: Params, step: Step, *, ds: Mapping[str, Array], implicit: bool) -> State:
+        """The state after ``step.h`` with the inputs held: ``discrete_step`` when ``implicit`` and declared,
+        else explicit Euler with ``ds`` (``rhs`` at ``s``). The one place both the agents and the reference
+        simulator take a step."""
+        if implicit and self.discrete_step is not None:
+            return self.discrete_step(s, obs, nbr, leader, b, p, step, ds)
+        return {k: v + step.h * ds[k] for k, v in s.items()}
 
     def initial_state(self, x: Array, v: Array | None, p: Params) -> State:
         """Plant at ``x`` (``v``), every observer state zero except ``d = d0`` (the scenario's choice)."""

@@ -2,6 +2,10 @@
 
 The neighbour terms of all followers are ``L @ Q`` (sparse, ``O(edges)``), the leader terms are
 ``b * (...)`` with ``b`` of shape ``(N, 1)``: the same local equations as an agent, vectorized.
+
+``discretization = "implicit"`` (Euler only) takes each step with the algorithm's ``discrete_step``
+(:mod:`lftrack.agents.core.discrete`), every follower with its neighbours' values held over the step, as
+the agents do; RK4 and ``"explicit"`` integrate the equations as printed.
 """
 
 from __future__ import annotations
@@ -13,11 +17,12 @@ import numpy as np
 import scipy.sparse as sp
 
 from lftrack.agents.core.algorithm import Algorithm, NeighbourEntry, State
+from lftrack.agents.core.discrete import DISCRETIZATIONS, Step
 from lftrack.agents.core.graph import Graph
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 
-__all__ = ["METHODS", "Problem", "derivatives", "laplacian_operator", "simulate"]
+__all__ = ["METHODS", "Problem", "derivatives", "euler_step", "laplacian_operator", "simulate"]
 
 METHODS = ("euler", "rk4")
 DENSE_BELOW = 256  # below this many followers a dense L @ Q beats CSR
@@ -52,6 +57,13 @@ Laplacian = np.ndarray | sp.csr_array
 def derivatives(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np.ndarray,
                 y: Mapping[str, State]) -> tuple[Combined, State, np.ndarray, dict]:
     """Right-hand side of the whole system at leader input ``u0``; also the observations, ``u``, leader view."""
+    dy, obs, _, u, leader = _evaluate(problem, L, b, p, u0, y)
+    return dy, obs, u, leader
+
+
+def _evaluate(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np.ndarray,
+              y: Mapping[str, State]) -> tuple[Combined, State, State, np.ndarray, dict]:
+    """:func:`derivatives` plus the neighbour terms ``nbr``."""
     alg = problem.algorithm
     leader = problem.leader.view(y["l"], u0)
     obs = alg.observe(y["f"], leader, b, p)
@@ -60,7 +72,24 @@ def derivatives(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np
         df, u = _rhs_with_views(problem, obs, nbr, leader, b, p, y["f"])
     else:
         df, u = alg.rhs(y["f"], obs, nbr, leader, b, p)
-    return {"f": df, "l": problem.leader.rhs(y["l"], u0)}, obs, u, leader
+    return {"f": df, "l": problem.leader.rhs(y["l"], u0)}, obs, nbr, u, leader
+
+
+def euler_step(problem: Problem, L: Laplacian, b: np.ndarray, p: Params, u0: np.ndarray, y: Mapping[str, State],
+               dt: float, *, discretization: str = "explicit") -> Combined:
+    """One Euler step of the whole system from ``y`` at leader input ``u0``, as :func:`simulate` takes it."""
+    dy, obs, nbr, _, leader = _evaluate(problem, L, b, p, u0, y)
+    return _euler_step(problem.algorithm, y, dy, obs, nbr, leader, b, p, _step(L, dt), discretization == "implicit")
+
+
+def _step(L: Laplacian, dt: float) -> Step:
+    return Step(dt, np.asarray(L.diagonal(), dtype=float).reshape(-1, 1))  # d (L @ Q)_i / d Q_i = L_ii
+
+
+def _euler_step(alg: Algorithm, y: Mapping[str, State], dy: Combined, obs: State, nbr: State,
+                leader: Mapping[str, np.ndarray], b: np.ndarray, p: Params, step: Step, implicit: bool) -> Combined:
+    return {"f": alg.advance(y["f"], obs, nbr, leader, b, p, step, ds=dy["f"], implicit=implicit),
+            "l": {n: v + step.h * dy["l"][n] for n, v in y["l"].items()}}
 
 
 def _rhs_with_views(problem: Problem, obs: State, nbr: State, leader: Mapping[str, np.ndarray], b: np.ndarray,
@@ -102,9 +131,12 @@ def _rk4(f: Callable[[int, Combined], Combined], k: int, y: Combined, dt: float,
 
 
 def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4",
-             record_dt: float | None = None,
-             progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
+             record_dt: float | None = None, progress: Callable[[float], None] | None = None,
+             discretization: str = "explicit") -> dict[str, np.ndarray]:
     """Integrate the ideal system from 0 to ``duration`` with fixed step ``dt``.
+
+    ``discretization`` is ``"explicit"`` (the equations as printed) or ``"implicit"`` (the algorithm's
+    ``discrete_step``, Euler only; an algorithm without one takes explicit Euler steps).
 
     Returns the time series: ``t`` (T,), leader ``x0``, ``v0``, ``u0`` (T, dim) and every recorded
     follower signal the algorithm records (:attr:`Algorithm.recorded`), shape (T, N, dim). The grid is every
@@ -112,6 +144,12 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if discretization not in DISCRETIZATIONS:
+        raise ValueError(f"discretization must be one of {DISCRETIZATIONS}, got {discretization!r}")
+    implicit = discretization == "implicit"
+    if implicit and method != "euler":
+        raise ValueError("the implicit discretization is an Euler step: use method='euler' (RK4 integrates the "
+                         "equations as printed)")
     if not (dt > 0 and duration > 0 and np.isfinite(dt) and np.isfinite(duration)):
         raise ValueError(f"dt and duration must be > 0, got dt={dt}, duration={duration}")
     problem.graph.require_reachable()
@@ -123,6 +161,7 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
     p = problem.vector_params()
     u0_half = problem.leader.u0_table(np.arange(2 * steps + 1) * (dt / 2))  # u0 at every half step
     step = _rk4 if method == "rk4" else _euler
+    alg, ctx = problem.algorithm, _step(L, dt)
 
     def f(half: int, y: Combined) -> Combined:
         return derivatives(problem, L, b, p, u0_half[half], y)[0]
@@ -132,7 +171,7 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
     out: dict[str, np.ndarray] = {}
     n_rec, row = len(rec_steps), 0
     for k in range(steps + 1):
-        dy, obs, u, leader = derivatives(problem, L, b, p, u0_half[2 * k], y)
+        dy, obs, nbr, u, leader = _evaluate(problem, L, b, p, u0_half[2 * k], y)
         if k == rec_steps[row]:
             values = {**y["f"], **obs, "u": u, **{f"{q}_l": leader[q] for q in ("x0", "v0", "u0")}}
             if not out:
@@ -143,7 +182,9 @@ def simulate(problem: Problem, *, duration: float, dt: float, method: str = "rk4
             row += 1
             if progress is not None:
                 progress(k * dt)
-        if k < steps:
+        if k < steps and implicit:
+            y = _euler_step(alg, y, dy, obs, nbr, leader, b, p, ctx, True)
+        elif k < steps:
             y = step(f, k, y, dt, dy)
     ts = {"t": rec_steps * dt}
     ts.update({q: out.pop(f"{q}_l") for q in ("x0", "v0", "u0")})
