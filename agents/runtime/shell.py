@@ -41,6 +41,7 @@ class ShellStatistics(NamedTuple):
     stale: int  # the core's: older than what the mailbox held
     overwritten: int  # the core's: replaced before a tick used them
     expired: int  # the core's: dropped for age
+    late_steps: int  # the core's: sub-steps of ticks that came more than LATE_AFTER periods after the last
 
 
 class RejectLog:
@@ -125,7 +126,7 @@ class AgentShell:
     def statistics(self) -> ShellStatistics:
         core = self.core.statistics()
         return ShellStatistics(dict(self._sent), dict(self._received), dict(self._rejected), self._ticks,
-                               self._missed, core.stale, core.overwritten, core.expired)
+                               self._missed, core.stale, core.overwritten, core.expired, core.late_steps)
 
     def stats_record(self, t: float | None = None, **extra: Any) -> dict[str, Any]:
         """The ``stats`` telemetry record (the fields of :class:`ShellStatistics`)."""

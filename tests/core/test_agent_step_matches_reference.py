@@ -1,5 +1,6 @@
 """A follower's tick is the reference simulator's Euler step: same state, same neighbour values -> the same
-next state (to 1e-12), for every built-in algorithm, on a graph with several leader links and tau_i."""
+next state (to 1e-12), for every built-in algorithm, on a graph with several leader links and tau_i, with the
+sgn terms explicit (as printed) and implicit (lftrack.agents.core.discrete)."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import pytest
 
 from lftrack.agents.core import graph as graphs
 from lftrack.agents.core.algorithms import ALGORITHMS
+from lftrack.agents.core.discrete import DISCRETIZATIONS
 from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params
 from lftrack.agents.core.profiles import Sine
-from lftrack.agents.core.reference import Problem, derivatives, laplacian_operator
+from lftrack.agents.core.reference import Problem, derivatives, euler_step, laplacian_operator
 from lftrack.agents.runtime.agent import FollowerCore
 from lftrack.transport.wire import Message
 
@@ -19,9 +21,10 @@ RUN = "step"
 DT = 1e-3
 
 
+@pytest.mark.parametrize("discretization", DISCRETIZATIONS)
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
 @pytest.mark.parametrize("dim", [1, 2])
-def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> None:
+def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int, discretization: str) -> None:
     alg = ALGORITHMS[name]
     rng = np.random.default_rng(11)
     n = 6
@@ -33,13 +36,23 @@ def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> N
     y = problem.initial_state()
     y["f"] = {k: rng.normal(size=v.shape) if k != "d" else rng.uniform(0, 2, v.shape) for k, v in y["f"].items()}
     y["l"] = {k: rng.normal(size=v.shape) for k, v in y["l"].items()}
+    if discretization == "implicit" and "d" in y["f"]:
+        y["f"]["d"][::2] *= 2000.0  # wide enough to land on the sliding surface: both branches of the step
     t0 = 3.7
     u0 = leader.u0(t0)
     p = problem.vector_params()
-    dy, obs, u, view = derivatives(problem, laplacian_operator(graph), graph.b.reshape(-1, 1), p, u0, y)
+    L, b = laplacian_operator(graph), graph.b.reshape(-1, 1)
+    dy, obs, u, view = derivatives(problem, L, b, p, u0, y)
+    expected = euler_step(problem, L, b, p, u0, y, DT, discretization=discretization)["f"]
+    if discretization == "implicit" and alg.discrete_step is not None:  # not vacuous: some steps differ
+        explicit = euler_step(problem, L, b, p, u0, y, DT)["f"]
+        own = "z" if "z" in alg.observer_states and alg.order == 1 else "u0_hat"
+        same = np.isclose(expected[own], explicit[own], rtol=0, atol=1e-12).all(axis=1)
+        assert same.any() and not same.all()
     for i, fid in enumerate(graph.ids):
         nbrs = {graph.ids[j]: w for j, w in graph.neighbours(i).items()}
-        core = FollowerCore(RUN, fid, alg, params.for_follower(i), graph.b[i], nbrs, np.zeros(dim), np.zeros(dim))
+        core = FollowerCore(RUN, fid, alg, params.for_follower(i), graph.b[i], nbrs, np.zeros(dim), np.zeros(dim),
+                            discretization=discretization)
         core.state = {k: v[i].copy() for k, v in y["f"].items()}
         for j in graph.neighbours(i):
             core.on_message(Message(RUN, graph.ids[j], fid, 0, t0, {q: obs[q][j] for q in alg.shared}), t0)
@@ -49,5 +62,7 @@ def test_follower_tick_equals_the_reference_euler_step(name: str, dim: int) -> N
         np.testing.assert_allclose(core.telemetry()["u"], u[i], rtol=0, atol=1e-12)
         core.tick(t0 + DT)
         for k, v in y["f"].items():
-            np.testing.assert_allclose(core.state[k], v[i] + DT * dy["f"][k][i], rtol=0, atol=1e-12,
+            np.testing.assert_allclose(core.state[k], expected[k][i], rtol=0, atol=1e-12,
                                        err_msg=f"{name}: {fid}.{k}")
+            if discretization == "explicit":
+                np.testing.assert_allclose(core.state[k], v[i] + DT * dy["f"][k][i], rtol=0, atol=1e-12)

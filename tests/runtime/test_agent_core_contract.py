@@ -102,11 +102,17 @@ def test_restart_empties_the_mailbox_and_does_not_integrate_over_the_outage(core
     core.tick(0.0)
     core.tick(0.01)
     held = {k: v.copy() for k, v in core.state.items()}  # type: ignore[attr-defined]
+    before = core.telemetry()
     core.restart(5.0, resume=True, down_for=0.0)
     assert core.ages(5.0) == {}
     core.tick(5.0)  # first tick after the restart: no step over the 5 s down
     after = core.state  # type: ignore[attr-defined]
-    assert all(np.array_equal(after[k], held[k]) for k in held)
+    assert all(np.array_equal(after[k], held[k]) for k in ("x", "v") if k in held)
+    if core.id == "leader":
+        assert all(np.array_equal(after[k], held[k]) for k in held)
+    else:  # observations where they were: no step, and no jump now that the leader is not heard (rebase)
+        now = core.telemetry()
+        assert all(np.allclose(now[k], before[k], rtol=0, atol=1e-12) for k in before if k != "u")
 
 
 def test_fresh_restart_resets_the_observers_and_keeps_the_plant(core: AgentCore) -> None:
