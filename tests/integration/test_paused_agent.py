@@ -1,0 +1,77 @@
+"""A follower paused with SIGSTOP for 5 s in a real run is not thrown off: its late tick is split into bounded
+sub-steps (counted), and its position moves no more than the leader did meanwhile (it was thrown 1.28 -> 8.57 by
+one 10 s Euler step before). Checked on what holds at any load: the telemetry of the run itself."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lftrack.agents.runtime.telemetry import read_records
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+
+def _pid_of(agent: str, telemetry: Path) -> int:
+    """The agent process whose command line has ``--id agent`` and ``--out telemetry``."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            args = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        words = [a.decode(errors="replace") for a in args]
+        if "agent" in words and f"{agent}" in words and str(telemetry) in words:
+            return int(entry.name)
+    raise AssertionError(f"no process of {agent} with --out {telemetry}")
+
+
+def _ticks(path: Path) -> list[dict]:
+    return [r for r in read_records(path) if r.get("k") == "tick"] if path.exists() else []
+
+
+def test_a_paused_follower_resumes_without_a_jump(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "lftrack", "run", "paper-first-order", "--duration", "25",
+                            "--out", str(out)], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT)
+    try:
+        telemetry = out / "agents"
+        deadline = time.monotonic() + 120
+        while not any(r["t"] > 5.0 for r in _ticks(telemetry / "f3.telemetry")):  # flushed every 0.5 s
+            assert run.poll() is None and time.monotonic() < deadline, "the run never got to t = 5 s"
+            time.sleep(0.2)
+        pid = _pid_of("f3", telemetry)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(5.0)
+        os.kill(pid, signal.SIGCONT)
+        output, _ = run.communicate(timeout=180)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 0, output.decode(errors="replace")[-3000:]
+    f3 = _ticks(telemetry / "f3.telemetry")
+    t = np.array([r["t"] for r in f3])
+    gap = int(np.argmax(np.diff(t)))
+    before, after = f3[gap], f3[gap + 1]
+    assert after["t"] - before["t"] > 4.0  # the pause
+    leader = _ticks(telemetry / "leader.telemetry")
+    tl = np.array([r["t"] for r in leader])
+    x0 = np.array([r["v"]["x0"][0] for r in leader])
+    during = (tl >= before["t"]) & (tl <= after["t"])
+    leader_moved = float(np.max(np.abs(x0[during] - x0[during][0])))
+    jump = abs(after["v"]["x"][0] - before["v"]["x"][0])
+    assert jump <= leader_moved + 0.1, (jump, leader_moved)
+    stats = [r for r in read_records(telemetry / "f3.telemetry") if r.get("k") == "stats"][-1]
+    assert stats["late_steps"] >= 4.0 / 0.005  # split into sub-steps of at most one 5 ms period, counted
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["network"]["agents"]["f3"]["ticks"] > 0
