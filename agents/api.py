@@ -84,7 +84,7 @@ def run_scenario(scenario: str | Path | Scenario, *, faults: Faults = None, virt
         metrics = run_virtual_to_dir(sc, out, faults=model, duration=duration, seed=seed, progress=False)
         return _from_dir(sc, metrics, Path(out))
     result = simulate_virtual(sc, faults=model, duration=duration, seed=seed, progress=False)
-    ts, metrics = summarize(sc, result.records, duration=result.duration)
+    ts, metrics = summarize(sc, result.records, duration=result.duration, faults=result.model)
     return RunResult(sc, metrics, ts, result.records, result.fault_statistics, result.fault_events)
 
 

@@ -38,8 +38,17 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "simulate")
     metrics = simulate_to_dir(scenario, out, dt=args.dt, method=args.method, duration=args.duration)
     print(summary_table(metrics))
+    _print_health(metrics)
     print(f"run directory: {out}")
     return 0
+
+
+def _print_health(metrics: dict[str, Any]) -> None:
+    """The run's health warnings (``metrics["health"]``), after its summary table."""
+    warnings = metrics.get("health", {}).get("warnings", [])
+    print(f"health: {len(warnings)} warning(s), see report.md" if warnings else "health: OK, no warnings")
+    for w in warnings:
+        print(f"  warning ({w['code']}): {w['message']}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -61,6 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
         print(f"deviation from the ideal run of the same tick: x max {dev['max']:.3e}, rms {dev['rms']:.3e}")
+    _print_health(metrics)
     print(f"run directory: {out}")
     return 0
 
@@ -94,10 +104,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
     table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
     grid = table.grid("tail_error")
+    warned = {(c["delay"], c["loss"]) for c in table.cells if c["warnings"]}
     print(f"steady tracking error max|x_i - x0| over the last {TAIL_WINDOW_S:g} s (rows: delay s, columns: loss)")
     print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
     for d, row in zip(table.delays, grid, strict=True):
-        print(f"{d:>12g} " + "".join(f"{v:>9.3f}" for v in row))
+        print(f"{d:>12g} " + "".join(f"{v:>8.3f}{'!' if (d, p) in warned else ' '}"
+                                     for p, v in zip(table.losses, row, strict=True)))
+    if warned:
+        print(f"!: {len(warned)} cell(s) with health warnings (see report.md)")
     print(f"ideal graph, same tick: {table.ideal.get('tail_error', float('nan')):.3f}")
     print(f"sweep directory: {out}")
     return 0

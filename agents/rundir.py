@@ -1,7 +1,9 @@
 """The run directory: what every run (ideal, distributed, virtual) leaves behind.
 
 ``status.json`` is written first with ``state = "running"`` and rewritten at the end as ``complete``,
-``interrupted`` or ``failed`` with a reason, so a directory is never half-written without saying so.
+``interrupted`` or ``failed`` with a reason, so a directory is never half-written without saying so. It also
+lists the run's health ``warnings`` (:mod:`lftrack.agents.analysis.health`): a run is ``complete`` with
+warnings, never silently fine.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from lftrack.agents.analysis import health as health_mod
 from lftrack.agents.analysis import metrics as metrics_mod
 from lftrack.agents.analysis import report as report_mod
 from lftrack.agents.analysis import timeseries_io
@@ -69,11 +72,12 @@ class RunDir:
         self.path = Path(path)
         self.kind = kind
         self.path.mkdir(parents=True, exist_ok=True)
+        self.warnings: list[str] = []  # the health warnings of the results, once written
         self.set_state("running")
 
     def set_state(self, state: str, detail: str = "") -> None:
         _write_json(self.path / "status.json", {
-            "state": state, "kind": self.kind, "detail": detail,
+            "state": state, "kind": self.kind, "detail": detail, "warnings": list(self.warnings),
             "updated": datetime.now(UTC).isoformat(timespec="seconds")})
 
     def write_json(self, name: str, data: Any) -> Path:
@@ -84,12 +88,14 @@ class RunDir:
                       ideal: Mapping[str, np.ndarray] | None = None,
                       metrics: Mapping[str, Any] | None = None,
                       extra_metrics: Mapping[str, Any] | None = None,
-                      extra_sections: dict[str, str] | None = None, figures: bool = True) -> dict[str, Any]:
+                      extra_sections: dict[str, str] | None = None, figures: bool = True,
+                      baseline: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
         """Time series (npz + csv), metrics.json, figures, report.md. Returns the metrics.
 
         ``metrics`` are the run's metrics when already computed (a distributed run's ``analyse_run``);
         by default they are computed here (``compute_metrics``, and ``deviation_from_ideal`` with ``ideal``).
-        ``extra_metrics`` join them either way.
+        ``metrics["health"]`` is computed here when missing (``baseline``: the no-observer baseline run to
+        compare with). ``extra_metrics`` join them either way. The health warnings go to ``status.json``.
         """
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
@@ -98,11 +104,14 @@ class RunDir:
             if ideal is not None:
                 metrics["deviation_from_ideal"] = metrics_mod.deviation_from_ideal(ts, ideal)
         written = {**metrics, **(extra_metrics or {})}
+        if "health" not in written:
+            written["health"] = health_mod.assess(ts, written, meta, baseline=baseline)
+        self.warnings = [w["message"] for w in written["health"]["warnings"]]
         metrics_mod.write_metrics(self.path / "metrics.json", written)
         if figures:
             from lftrack.agents.analysis import plots
 
-            plots.plot_run(ts, meta, self.path, ideal=ideal)
+            plots.plot_all(ts, meta, self.path, ideal=ideal)
         report_mod.write_report(self.path, written, meta, extra_sections)
         return written
 

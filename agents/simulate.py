@@ -13,14 +13,41 @@ from lftrack.agents.progress import Progress
 from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.scenarios import Scenario
 
-__all__ = ["ideal_run", "run_meta", "simulate_to_dir"]
+__all__ = ["baseline_run", "baseline_scenario", "graph_record", "ideal_run", "run_meta", "simulate_to_dir"]
+
+
+def graph_record(scenario: Scenario) -> dict[str, Any]:
+    """The follower graph as plain data: ``followers``, 1-based ``edges`` ``[i, j, a_ij]``, ``leader_weights``."""
+    g = scenario.graph
+    return {"followers": g.n, "edges": [[i + 1, j + 1, w] for i, j, w in g.edges], "leader_weights": g.b.tolist()}
 
 
 def run_meta(scenario: Scenario, *, dt: float, method: str, duration: float, kind: str) -> dict[str, Any]:
     return {"scenario": scenario.name, "algorithm": scenario.algorithm.name, "order": scenario.algorithm.order,
             "estimates": dict(scenario.algorithm.estimates), "recorded": list(scenario.algorithm.recorded),
             "followers": scenario.graph.ids, "dim": scenario.dim, "params": scenario.params.to_dict(),
-            "assumed": scenario.assumed, "dt": dt, "method": method, "duration": duration, "kind": kind}
+            "assumed": scenario.assumed, "dt": dt, "method": method, "duration": duration, "kind": kind,
+            "graph": graph_record(scenario)}
+
+
+def baseline_scenario(scenario: Scenario) -> Scenario | None:
+    """The scenario with the consensus baseline of its order (no input observer), or ``None`` when its algorithm
+    is that baseline already (:func:`lftrack.agents.analysis.health.baseline_name`)."""
+    from lftrack.agents.analysis.health import baseline_name
+    from lftrack.agents.core.algorithms import ALGORITHMS
+
+    name = baseline_name(scenario.algorithm.name, scenario.algorithm.order)
+    return None if name is None else replace(scenario, algorithm=ALGORITHMS[name])
+
+
+def baseline_run(scenario: Scenario, *, dt: float, method: str, duration: float) -> dict[str, np.ndarray] | None:
+    """The no-observer baseline on the ideal graph (:func:`baseline_scenario`), same gains, tick and method."""
+    base = baseline_scenario(scenario)
+    if base is None:
+        return None
+    with np.errstate(all="ignore"):  # an unstable baseline gives non-finite values; health then skips it
+        ts, _ = ideal_run(base, dt=dt, method=method, duration=duration, label=f"baseline {base.algorithm.name}")
+    return ts
 
 
 def ideal_run(scenario: Scenario, *, dt: float | None = None, method: str | None = None,
@@ -41,4 +68,5 @@ def simulate_to_dir(scenario: Scenario, out: Path, **overrides: Any) -> dict[str
     with RunDir(out, "simulate") as run:
         run.write_json("scenario.json", scenario_record(scenario))
         ts, meta = ideal_run(scenario, **overrides)
-        return run.write_results(ts, meta)
+        baseline = baseline_run(scenario, dt=meta["dt"], method=meta["method"], duration=meta["duration"])
+        return run.write_results(ts, meta, baseline=baseline)

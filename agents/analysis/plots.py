@@ -23,23 +23,23 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ._common import atomic_open, follower_array, follower_ids, leader_array, time_array
+from ._common import follower_array, follower_ids, leader_array, time_array
+from ._draw import DPI, FEW, band, describe, draw_followers, draw_ideal, legend, new_figure, save, shade_faults, stride
 from .metrics import error_signals
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
 __all__ = [
     "DPI",
     "FIRST_ORDER_PANELS",
     "SECOND_ORDER_PANELS",
+    "plot_all",
     "plot_first_order",
     "plot_run",
     "plot_second_order",
 ]
 
-DPI = 110
 _ERROR_FLOOR = 1e-12
 _THRESHOLDS = (0.2, 0.05, 0.01)
 _SYMBOL = {"x0": "$x_0$", "v0": "$v_0$", "u0": "$u_0$"}
@@ -112,36 +112,8 @@ def panels_for(meta: Mapping[str, Any]) -> tuple[_Panel, ...]:
                  for k, p in enumerate(panels))
 
 
-def _new_figure(figsize: tuple[float, float]) -> Figure:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=DPI)
-    return path
-
-
-def _stride(t: np.ndarray, max_points: int) -> np.ndarray:
-    """Sample indices (at most ~``max_points``, always including the last) to keep plots fast."""
-    step = max(1, math.ceil(t.size / max_points))
-    idx = np.arange(0, t.size, step)
-    return idx if idx[-1] == t.size - 1 else np.append(idx, t.size - 1)
-
-
-def _describe(meta: Mapping[str, Any]) -> str:
-    dt = meta.get("dt")
-    parts = [str(meta.get("algorithm", "?")), f"dt={dt:g}" if isinstance(dt, (int, float)) else "dt=?"]
-    parts.append(str(meta.get("method", "?")))
-    dim = int(meta.get("dim", 1) or 1)
-    if dim > 1:
-        parts.append(f"component 0 of dim={dim}")
-    return ", ".join(parts)
+def _component_title(panel: _Panel, k: int, dim: int) -> str:
+    return f"({panel.letter}) {panel.title}" + (f", component {k}" if dim > 1 else "")
 
 
 def _draw_panel(
@@ -151,29 +123,29 @@ def _draw_panel(
     meta: Mapping[str, Any],
     ideal: Mapping[str, np.ndarray] | None,
     max_points: int,
+    k: int = 0,
 ) -> None:
     t = time_array(ts)
-    idx = _stride(t, max_points)
-    y = follower_array(ts, panel.key)[idx, :, 0]
+    idx = stride(t, max_points)
+    values = follower_array(ts, panel.key)
+    dim = values.shape[2]
+    y = values[idx, :, k]
     if panel.ref and panel.ref in ts:  # drawn first (underneath): converged followers stay visible
-        ref = leader_array(ts, panel.ref)[idx, 0]
+        ref = leader_array(ts, panel.ref)[idx, k]
         ax.plot(t[idx], ref, color="black", lw=2.6, label=f"leader {_SYMBOL.get(panel.ref, panel.ref)}")
-    own = follower_array(ts, panel.own)[idx, :, 0] if panel.own and panel.own in ts else None
-    for i, fid in enumerate(follower_ids(meta, y.shape[1])):
-        ax.plot(t[idx], y[:, i], color=f"C{i % 10}", lw=1.2, label=fid)
-        if own is not None:
-            ax.plot(t[idx], own[:, i], color=f"C{i % 10}", lw=0.9, ls="--")
+    own = follower_array(ts, panel.own)[idx, :, k] if panel.own and panel.own in ts else None
+    ids = follower_ids(meta, y.shape[1])
+    draw_followers(ax, t[idx], y, ids, own=own)
     if ideal is not None and panel.key in ideal:
         ti = time_array(ideal)
-        ii = _stride(ti, max_points)
-        yi = follower_array(ideal, panel.key)[ii, :, 0]
-        for i in range(yi.shape[1]):
-            ax.plot(ti[ii], yi[:, i], color="0.4", ls="--", lw=0.8, label="ideal run" if i == 0 else None)
-    ax.set_title(f"({panel.letter}) {panel.title}", fontsize=10)
+        ii = stride(ti, max_points)
+        draw_ideal(ax, ti[ii], follower_array(ideal, panel.key)[ii, :, k])
+    shade_faults(ax, meta.get("faults"), t_min=float(t[0]), t_max=float(t[-1]))
+    ax.set_title(_component_title(panel, k, dim), fontsize=10)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel(panel.ylabel)
+    ax.set_ylabel(panel.ylabel + (f" [{k}]" if dim > 1 else ""))
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, ncol=2, loc="best", framealpha=0.8)
+    legend(ax, len(ids))
 
 
 def _plot_figure(
@@ -190,21 +162,28 @@ def _plot_figure(
     have = [p for p in panels if p.key in ts]
     written: list[Path] = []
     if have:
-        rows = math.ceil(len(have) / 2)
-        fig = _new_figure((11.0, 3.4 * rows + 0.6))
-        axes = fig.subplots(rows, 2, squeeze=False).ravel()
-        for ax, panel in zip(axes, have, strict=False):
-            _draw_panel(ax, panel, ts, meta, ideal, max_points)
-        for ax in axes[len(have) :]:
+        dim = follower_array(ts, have[0].key).shape[2]
+        if dim == 1:
+            rows, cols = math.ceil(len(have) / 2), 2
+            cells = [(p, 0) for p in have]
+        else:  # one row per panel, one column per component
+            rows, cols = len(have), dim
+            cells = [(p, k) for p in have for k in range(dim)]
+        fig = new_figure((11.0 if dim == 1 else 5.2 * dim, 3.4 * rows + 0.6))
+        axes = fig.subplots(rows, cols, squeeze=False).ravel()
+        for ax, (panel, k) in zip(axes, cells, strict=False):
+            _draw_panel(ax, panel, ts, meta, ideal, max_points, k)
+        for ax in axes[len(cells) :]:
             ax.set_visible(False)
-        fig.suptitle(f"Figure {number} (order {meta.get('order', '?')}): {_describe(meta)}", fontsize=12)
-        written.append(_save(fig, out / f"figure{number}.png"))
+        fig.suptitle(f"Figure {number} (order {meta.get('order', '?')}): {describe(meta)}", fontsize=12)
+        written.append(save(fig, out / f"figure{number}.png"))
     for panel in have:
-        fig = _new_figure((6.4, 4.4))
-        ax = fig.subplots()
-        _draw_panel(ax, panel, ts, meta, ideal, max_points)
-        ax.set_title(f"({panel.letter}) {panel.title}\n{_describe(meta)}", fontsize=10)
-        written.append(_save(fig, out / f"figure{number}{panel.letter}_{panel.slug}.png"))
+        dim = follower_array(ts, panel.key).shape[2]
+        fig = new_figure((6.4 if dim == 1 else 5.2 * dim, 4.4))
+        for k, ax in enumerate(fig.subplots(1, dim, squeeze=False).ravel()):
+            _draw_panel(ax, panel, ts, meta, ideal, max_points, k)
+            ax.set_title(f"{_component_title(panel, k, dim)}\n{describe(meta)}", fontsize=10)
+        written.append(save(fig, out / f"figure{number}{panel.letter}_{panel.slug}.png"))
     if "d" in ts:
         written.append(_plot_gain(ts, meta, out, max_points))
     errors = _plot_errors(ts, meta, out, ideal, max_points)
@@ -215,18 +194,21 @@ def _plot_figure(
 
 def _plot_gain(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], out: Path, max_points: int) -> Path:
     t = time_array(ts)
-    idx = _stride(t, max_points)
-    d = follower_array(ts, "d")[idx, :, 0]
-    fig = _new_figure((6.4, 4.4))
-    ax = fig.subplots()
-    for i, fid in enumerate(follower_ids(meta, d.shape[1])):
-        ax.plot(t[idx], d[:, i], color=f"C{i % 10}", lw=1.2, label=fid)
-    ax.set_title(f"adaptive gain $d_i$ (adaptive-gain)\n{_describe(meta)}", fontsize=10)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("$d_i$")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    return _save(fig, out / "adaptive_gain.png")
+    idx = stride(t, max_points)
+    d = follower_array(ts, "d")
+    dim = d.shape[2]
+    ids = follower_ids(meta, d.shape[1])
+    fig = new_figure((6.4 if dim == 1 else 5.2 * dim, 4.4))
+    for k, ax in enumerate(fig.subplots(1, dim, squeeze=False).ravel()):
+        draw_followers(ax, t[idx], d[idx, :, k], ids)
+        shade_faults(ax, meta.get("faults"), t_min=float(t[0]), t_max=float(t[-1]))
+        comp = f", component {k}" if dim > 1 else ""
+        ax.set_title(f"adaptive gain $d_i$ (adaptive-gain){comp}\n{describe(meta)}", fontsize=10)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("$d_i$" + (f" [{k}]" if dim > 1 else ""))
+        ax.grid(True, alpha=0.3)
+        legend(ax, len(ids))
+    return save(fig, out / "adaptive_gain.png")
 
 
 def _log_bottom(err: np.ndarray) -> float:
@@ -251,19 +233,21 @@ def _plot_errors(
     if not errs:
         return None
     t = time_array(ts)
-    idx = _stride(t, max_points)
+    idx = stride(t, max_points)
     ideal_errs: dict[str, np.ndarray] = {}
     if ideal is not None:
         ideal_errs = error_signals(ideal, meta.get("estimates"))
         ti = time_array(ideal)
-        ii = _stride(ti, max_points)
-    fig = _new_figure((9.0, 2.3 * len(errs) + 0.8))
+        ii = stride(ti, max_points)
+    fig = new_figure((9.0, 2.3 * len(errs) + 0.8))
     axes = fig.subplots(len(errs), 1, squeeze=False, sharex=True).ravel()
+    n = next(iter(errs.values())).shape[1]
     for ax, (name, err) in zip(axes, errs.items(), strict=True):
         if name in ideal_errs:
-            ax.plot(ti[ii], np.clip(ideal_errs[name][ii], _ERROR_FLOOR, None), color="0.55", ls="--", lw=0.8)
-        for i, fid in enumerate(follower_ids(meta, err.shape[1])):
-            ax.plot(t[idx], np.clip(err[idx, i], _ERROR_FLOOR, None), color=f"C{i % 10}", lw=1.0, label=fid)
+            ie = np.clip(ideal_errs[name][ii], _ERROR_FLOOR, None)
+            ax.plot(ti[ii], ie if n <= FEW else band(ie)[1], color="0.55", ls="--", lw=0.8)
+        draw_followers(ax, t[idx], np.clip(err[idx], _ERROR_FLOOR, None), follower_ids(meta, err.shape[1]), lw=1.0)
+        shade_faults(ax, meta.get("faults"), t_min=float(t[0]), t_max=float(t[-1]), label=ax is axes[0])
         for th in _THRESHOLDS:
             ax.axhline(th, color="black", lw=0.6, ls=":")
         ax.set_yscale("log")
@@ -272,12 +256,13 @@ def _plot_errors(
         ax.yaxis.set_minor_locator(NullLocator())  # minor log ticks dominate drawing time
         ax.set_ylabel(name.replace("_", " "), fontsize=9)
         ax.grid(True, which="major", alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=min(6, next(iter(errs.values())).shape[1]))
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(fontsize=7, ncol=min(6, n) if n <= FEW else 3)
     axes[-1].set_xlabel("t [s]")
-    note = "; dashed grey: ideal run" if ideal_errs else ""
+    note = "; dashed grey: ideal run" + (" (median)" if n > FEW else "") if ideal_errs else ""
     head = f"error norms, floored at {_ERROR_FLOOR:g} (dotted: 0.2, 0.05, 0.01{note})"
-    fig.suptitle(f"{head}\n{_describe(meta)}", fontsize=11)
-    return _save(fig, out / "errors.png")
+    fig.suptitle(f"{head}\n{describe(meta)}", fontsize=11)
+    return save(fig, out / "errors.png")
 
 
 def plot_first_order(
@@ -326,3 +311,25 @@ def plot_run(
     if order == 2:
         return plot_second_order(ts, meta, out_dir, ideal, max_points=max_points)
     raise ValueError(f'meta["order"] must be 1 or 2, got {order!r}')
+
+
+def plot_all(
+    ts: Mapping[str, np.ndarray],
+    meta: Mapping[str, Any],
+    out_dir: str | os.PathLike[str],
+    ideal: Mapping[str, np.ndarray] | None = None,
+    *,
+    max_points: int = 20_000,
+) -> list[Path]:
+    """Every figure of a run directory: :func:`plot_run`, then ``tail.png`` (the steady window), ``paths_xy.png``
+    (dim >= 2) and ``graph.png`` (when ``meta["graph"]`` describes the graph). Returns the paths written."""
+    from .graph_figure import plot_graph
+    from .run_figures import plot_paths, plot_tail
+
+    written = plot_run(ts, meta, out_dir, ideal, max_points=max_points)
+    out = Path(out_dir)
+    written += [p for p in (plot_tail(ts, meta, out, ideal), plot_paths(ts, meta, out, ideal, max_points=max_points))
+                if p is not None]
+    if meta.get("graph"):
+        written.append(plot_graph(meta["graph"], out / "graph.png", title=str(meta.get("scenario") or "")))
+    return written

@@ -1,4 +1,5 @@
-"""A run's ``report.md``: parameters (paper-given and assumed), the metrics table and figure links."""
+"""A run's ``report.md``: health and warnings first, then the run, parameters (paper-given and assumed), the
+metrics table, the faults injected and the figures; one function per section."""
 
 from __future__ import annotations
 
@@ -11,10 +12,11 @@ from typing import Any
 
 from ._common import atomic_open, to_jsonable
 
-__all__ = ["summary_table", "write_report"]
+__all__ = ["figures_section", "health_section", "metrics_section", "parameters_section", "run_section",
+           "summary_table", "write_report"]
 
 _FIGURE_ORDER = ("figure3.png", "figure4.png")
-_TAIL_FIGURES = ("adaptive_gain.png", "errors.png")
+_TAIL_FIGURES = ("adaptive_gain.png", "errors.png", "tail.png", "paths_xy.png", "graph.png")
 
 
 def _fmt_time(v: Any) -> str:
@@ -105,6 +107,85 @@ def _figure_lines(out: Path) -> list[str]:
     return lines
 
 
+def _pct(v: Any) -> str:
+    return "n/a" if v is None else f"{100 * float(v):.1f}%"
+
+
+def health_section(metrics: Mapping[str, Any]) -> str | None:
+    """The ``Health`` section: every warning of ``metrics["health"]``, then the checks and their rules."""
+    h = metrics.get("health")
+    if not isinstance(h, Mapping):
+        return None
+    warnings = h.get("warnings", [])
+    th = h.get("thresholds", {})
+    if warnings:
+        lines = [f"**{len(warnings)} warning{'s' * (len(warnings) != 1)}**: the run completed, but", ""]
+        lines += [f"- **{w['code']}**: {w['message']}" for w in warnings]
+    else:
+        lines = ["**OK**: no warnings."]
+    window = h.get("window_s")
+    lines += ["", "| check | this run | warns when |", "| --- | --- | --- |"]
+    base = h.get("baseline") or {}
+    if base.get("skipped"):
+        theirs = f"skipped: {base['skipped']}"
+    else:
+        ratio = base.get("ratio")
+        theirs = (f"{base['algorithm']}: {_fmt_num(base.get('tracking_steady_max'))}"
+                  + (f", ratio {ratio:.3g}" if ratio is not None else ""))
+    lines.append(f"| steady max\\|x_i - x0\\| (last {window:g} s) | {_fmt_num(h.get('tracking_steady_max'))} | "
+                 f"above the no-observer baseline, ideal graph, same tick ({theirs}) |")
+    growth = h.get("d_growth")
+    if growth:
+        rates = growth.get("rate_per_follower", {})
+        worst = max((f for f in rates if rates[f] is not None), key=lambda f: rates[f], default=None)
+        value = "n/a" if worst is None else f"{rates[worst]:.3g} /s ({worst})"
+        lines.append(f"| d_i growth rate, max (last {window:g} s) | {value} | >= {th.get('d_rate_per_s', 0):g} /s "
+                     f"and not slowing (second half >= {th.get('d_deceleration', 0):g} x first half) |")
+    timing = h.get("timing")
+    if timing:
+        on_time = {a: v["on_time_fraction"] for a, v in timing.items() if v["on_time_fraction"] is not None}
+        worst = min(on_time, key=lambda a: on_time[a], default=None)
+        missed = sum(v["missed_ticks"] for v in timing.values())
+        lines.append(f"| ticks on time, worst agent | {_pct(on_time.get(worst)) if worst else 'n/a'}"
+                     f"{f' ({worst})' if worst else ''}, {missed} missed in all | below "
+                     f"{100 * th.get('on_time_min', 0):g}% |")
+        late = max(timing, key=lambda a: timing[a]["late_substeps"])
+        lines.append(f"| late sub-steps, worst agent | {timing[late]['late_substeps']} ({late}) | above "
+                     f"{100 * th.get('late_substeps_max', 0):g}% of its ticks |")
+    return "\n".join(lines)
+
+
+def run_section(metrics: Mapping[str, Any], meta: Mapping[str, Any]) -> str:
+    """The ``Run`` section: algorithm, order, followers, dim, tick, method, duration."""
+    followers = meta.get("followers") or metrics.get("followers") or []
+    shown = ", ".join(map(str, followers[:12])) + (f", ... ({len(followers)} in all)" if len(followers) > 12 else "")
+    facts = {
+        "algorithm": meta.get("algorithm"),
+        "order": meta.get("order"),
+        "followers": shown or None,
+        "dim": meta.get("dim"),
+        "dt": meta.get("dt"),
+        "method": meta.get("method"),
+        "duration [s]": metrics.get("duration"),
+    }
+    return "\n".join(f"- **{k}**: {v}" for k, v in facts.items() if v is not None)
+
+
+def parameters_section(meta: Mapping[str, Any]) -> str:
+    """The ``Parameters`` section: every gain, marking the values the paper leaves open."""
+    return "\n".join(_parameter_rows(meta.get("params", {}) or {}, meta.get("assumed", {}) or {}))
+
+
+def metrics_section(metrics: Mapping[str, Any]) -> str:
+    """The ``Metrics`` section: :func:`summary_table` as a text block."""
+    return "\n".join(["```text", summary_table(metrics), "```"])
+
+
+def figures_section(out: Path) -> str:
+    """The ``Figures`` section: the PNGs present in ``out``."""
+    return "\n".join(_figure_lines(out))
+
+
 def write_report(
     out_dir: str | os.PathLike[str],
     metrics: Mapping[str, Any],
@@ -113,31 +194,29 @@ def write_report(
 ) -> Path:
     """Write ``out_dir/report.md`` atomically and return its path.
 
-    Sections: run description, parameters (``meta["params"]``, with ``meta["assumed"]`` marking the
-    values the paper leaves open: an entry is a note on a param, a value, or ``{"value", "reason"}``), the
-    :func:`summary_table`, links to the PNGs already in ``out_dir``, then ``extra_sections``
-    (title -> Markdown body) in order.
+    Sections, each made by its own function: ``Health`` (:func:`health_section`, first: the warnings),
+    ``Run``, ``Parameters`` (``meta["params"]``, with ``meta["assumed"]`` marking the values the paper leaves
+    open: an entry is a note on a param, a value, or ``{"value", "reason"}``), ``Metrics`` (:func:`summary_table`),
+    ``Faults`` (distributed runs: :func:`~lftrack.agents.analysis.faults.faults_section`), ``Figures`` (links to
+    the PNGs already in ``out_dir``), then ``extra_sections`` (title -> Markdown body) in order.
     """
+    from .faults import faults_section
+
     out = Path(out_dir)
-    followers = meta.get("followers") or metrics.get("followers") or []
     title = meta.get("scenario") or meta.get("algorithm") or "run"
-    lines = [f"# lftrack run report: {title}", ""]
-    facts = {
-        "algorithm": meta.get("algorithm"),
-        "order": meta.get("order"),
-        "followers": ", ".join(map(str, followers)) or None,
-        "dim": meta.get("dim"),
-        "dt": meta.get("dt"),
-        "method": meta.get("method"),
-        "duration [s]": metrics.get("duration"),
+    sections: dict[str, str | None] = {
+        "Health": health_section(metrics),
+        "Run": run_section(metrics, meta),
+        "Parameters": parameters_section(meta),
+        "Metrics": metrics_section(metrics),
+        "Faults": faults_section(meta, out),
+        "Figures": figures_section(out),
+        **(extra_sections or {}),
     }
-    lines += [f"- **{k}**: {v}" for k, v in facts.items() if v is not None]
-    lines += ["", "## Parameters", ""]
-    lines += _parameter_rows(meta.get("params", {}) or {}, meta.get("assumed", {}) or {})
-    lines += ["", "## Metrics", "", "```text", summary_table(metrics), "```", ""]
-    lines += ["## Figures", "", *_figure_lines(out), ""]
-    for section, body in (extra_sections or {}).items():
-        lines += [f"## {section}", "", body.rstrip(), ""]
+    lines = [f"# lftrack run report: {title}", ""]
+    for section, body in sections.items():
+        if body is not None:
+            lines += [f"## {section}", "", body.rstrip(), ""]
     path = out / "report.md"
     with atomic_open(path, "w") as fh:
         fh.write("\n".join(lines))

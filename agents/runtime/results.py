@@ -16,14 +16,17 @@ from typing import Any
 
 import numpy as np
 
+from lftrack.agents.analysis.faults import fault_meta
+from lftrack.agents.analysis.health import assess
 from lftrack.agents.analysis.metrics import compute_metrics, deviation_from_ideal
 from lftrack.agents.rundir import RunDir
 from lftrack.agents.runtime.telemetry import merge
-from lftrack.agents.simulate import ideal_run, run_meta
-from lftrack.scenarios import Scenario
+from lftrack.agents.simulate import baseline_run, ideal_run, run_meta
+from lftrack.scenarios import Scenario, network_spec
+from lftrack.transport.faults import FaultModel
 
-__all__ = ["RunAnalysis", "analyse_run", "ideal_reference", "ideal_summary", "ideal_tick", "merge_run",
-           "network_statistics", "write_distributed_run"]
+__all__ = ["RunAnalysis", "analyse_run", "baseline_reference", "ideal_reference", "ideal_summary", "ideal_tick",
+           "merge_run", "network_statistics", "write_distributed_run"]
 
 Records = Mapping[str, list[dict[str, Any]]]
 """Per agent id: its telemetry records (``tick``, ``event`` and ``stats``), as written by the agents."""
@@ -50,12 +53,12 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
 
 def _summed_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
     total: dict[str, Any] = {"sent": {}, "received": {}, "rejected": {}, "missed": 0, "stale": 0, "overwritten": 0,
-                             "expired": 0}
+                             "expired": 0, "late_substeps": 0}
     for rec in (r for r in records if r.get("k") == "stats"):
         for name in ("sent", "received", "rejected"):
             for key, n in rec.get(name, {}).items():
                 total[name][key] = total[name].get(key, 0) + n
-        for name in ("missed", "stale", "overwritten", "expired"):
+        for name in ("missed", "stale", "overwritten", "expired", "late_substeps"):
             total[name] += rec.get(name, 0)
     return total
 
@@ -81,6 +84,7 @@ def network_statistics(records: Records, rates: Mapping[str, float], speed: floa
                                    "p95": float(np.percentile(period, 95)) if period.size else None},
             "late_p95_s": float(np.percentile(late, 95)) if late.size else None,
             "missed_ticks": int(stats.get("missed", 0)),
+            "late_substeps": int(stats.get("late_substeps", 0)),  # sub-steps the agent ran late (0 if not counted)
             # a tick is on time if it started within half a period of its slot; skipped slots count as late
             "on_time_fraction": (float(np.sum(late <= 0.5 * nominal) / (late.size + int(stats.get("missed", 0))))
                                  if late.size else None),
@@ -106,6 +110,12 @@ def ideal_reference(scenario: Scenario, duration: float) -> dict[str, np.ndarray
     ts, _ = ideal_run(scenario, dt=ideal_tick(scenario), method="euler", duration=duration,
                       label="ideal (same tick)")
     return ts
+
+
+def baseline_reference(scenario: Scenario, duration: float) -> dict[str, np.ndarray] | None:
+    """The no-observer baseline of the same order on the ideal graph of the same tick (Euler at :func:`ideal_tick`),
+    or ``None`` when the scenario's algorithm is that baseline: what ``metrics["health"]`` compares with."""
+    return baseline_run(scenario, dt=ideal_tick(scenario), method="euler", duration=duration)
 
 
 def ideal_summary(scenario: Scenario, ideal: Mapping[str, np.ndarray]) -> dict[str, Any]:
@@ -145,7 +155,9 @@ class RunAnalysis:
 
 def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: str, speed: float | None = None,
                 ideal: Mapping[str, np.ndarray] | None = None,
-                ts: Mapping[str, np.ndarray] | None = None) -> RunAnalysis:
+                ts: Mapping[str, np.ndarray] | None = None, faults: FaultModel | None = None,
+                baseline: Mapping[str, np.ndarray] | None = None,
+                outages: Mapping[str, list[dict[str, Any]]] | None = None) -> RunAnalysis:
     """The one analysis of a distributed run.
 
     Parameters
@@ -157,30 +169,42 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
     speed : simulated seconds per wall second (default: the scenario's), for the tick periods.
     ideal : the ideal run of the same tick (:func:`ideal_reference`); pass one to reuse it across runs.
     ts : an already merged time series (default: ``records`` merged by :func:`merge_run`).
+    faults : the fault model the run applied (default: the scenario's own), for ``meta["faults"]``.
+    baseline : the no-observer baseline (:func:`baseline_reference`); pass one to reuse it across runs.
+    outages : per agent, liveliness outages ``{"lost", "back"}`` seen by a coordinator (shaded like crashes).
 
     Returns
     -------
     A :class:`RunAnalysis`. Its ``metrics`` are :func:`~lftrack.agents.analysis.metrics.compute_metrics`
     (tail window :data:`~lftrack.agents.analysis.metrics.TAIL_WINDOW_S`, Euclidean norms, settling times,
     ``tracking.tail_max_per_follower``), plus ``deviation_from_ideal``, ``network``
-    (:func:`network_statistics`) and ``ideal`` (:func:`ideal_summary`).
+    (:func:`network_statistics`), ``ideal`` (:func:`ideal_summary`) and ``health``
+    (:func:`~lftrack.agents.analysis.health.assess`). ``meta["faults"]`` holds what was injected and when
+    (:func:`~lftrack.agents.analysis.faults.fault_meta`).
     """
     dt = ideal_tick(scenario)
     merged = dict(ts) if ts is not None else merge_run(scenario, records, duration)
     reference = dict(ideal) if ideal is not None else ideal_reference(scenario, duration)
     meta = run_meta(scenario, dt=dt, method=f"agents @ {1 / dt:g} Hz", duration=duration, kind=kind)
+    meta["faults"] = fault_meta(network_spec(scenario.faults if faults is None else faults), records, outages)
     metrics = compute_metrics(merged, meta)
     metrics["deviation_from_ideal"] = deviation_from_ideal(merged, reference)
     rates = {a: scenario.runtime.rate_of(a) for a in records}
     metrics["network"] = network_statistics(records, rates, speed or scenario.runtime.speed)
     metrics["ideal"] = ideal_summary(scenario, reference)
+    base = baseline if baseline is not None else baseline_reference(scenario, duration)
+    metrics["health"] = assess(merged, metrics, meta, baseline=base)
     return RunAnalysis(merged, reference, meta, metrics)
 
 
 def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, kind: str, duration: float,
-                          speed: float | None = None, extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Analyse the run (:func:`analyse_run`) and write everything; ``extra`` joins the metrics. Returns them."""
-    analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed)
+                          speed: float | None = None, extra: Mapping[str, Any] | None = None,
+                          faults: FaultModel | None = None) -> dict[str, Any]:
+    """Analyse the run (:func:`analyse_run`, with the fault model it applied, default the scenario's) and write
+    everything; ``extra`` joins the metrics (a coordinator's ``launcher.outages`` are shaded). Returns them."""
+    outages = ((extra or {}).get("launcher") or {}).get("outages")
+    analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed, faults=faults,
+                           outages=outages)
     net, dt = analysis.metrics["network"], analysis.metrics["ideal"]["dt"]
     lines = [f"- {name}: {a['ticks']} ticks, missed {a['missed_ticks']}, on time "
              f"{(a['on_time_fraction'] or 0) * 100:.1f}%, message age p50/p95 "

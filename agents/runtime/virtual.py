@@ -135,16 +135,18 @@ def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, An
                              "speedup": result.duration / wall if wall > 0 else None},
                  "faults": {"statistics": faults["statistics"], "links": result.link_statistics}}
         return write_distributed_run(rundir, scenario, result.records, kind="virtual", duration=result.duration,
-                                     extra=extra)
+                                     extra=extra, faults=result.model)
 
 
 def summarize(scenario: Scenario, records: dict[str, list[dict[str, Any]]], *, duration: float,
-              ideal: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+              ideal: dict[str, np.ndarray] | None = None,
+              faults: FaultModel | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """The time series and the metrics a run directory would hold, without writing files (tests, sweeps).
 
     The analysis of :func:`write_distributed_run` (:func:`~lftrack.agents.runtime.results.analyse_run`,
     ``kind = "virtual"``); ``metrics["ideal"]`` holds the ideal run's own ``tracking_tail_max`` and
-    ``d_growth_last_tail``. Pass ``ideal`` (the ideal time series) to reuse one across runs.
+    ``d_growth_last_tail``. Pass ``ideal`` (the ideal time series) to reuse one across runs, ``faults`` (the model
+    the run applied, default the scenario's) for what the health and fault sections describe.
     """
-    analysis = analyse_run(scenario, records, duration=duration, kind="virtual", ideal=ideal)
+    analysis = analyse_run(scenario, records, duration=duration, kind="virtual", ideal=ideal, faults=faults)
     return analysis.ts, analysis.metrics

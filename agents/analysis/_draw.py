@@ -1,0 +1,165 @@
+"""Drawing helpers shared by every figure: Agg figures, follower lines that work for 2 or 200 followers, fault shading.
+
+Followers: up to :data:`FEW` of them get one labelled colour each (``C0..C9``). Beyond that each follower is a thin
+line coloured by its index (viridis), under a grey min–max band and the median in red; the legend then lists
+only the leader, the band, the median, the ideal run and the faults.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ._common import atomic_open
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+__all__ = ["DPI", "FEW", "band", "describe", "draw_followers", "draw_ideal", "follower_colours", "legend",
+           "new_figure", "save", "shade_faults", "stride"]
+
+DPI = 110
+FEW = 10
+"""Up to this many followers are drawn one labelled colour each."""
+
+PARTITION_COLOUR, CRASH_COLOUR, RESTART_COLOUR = "tab:orange", "tab:red", "tab:green"
+
+
+def new_figure(figsize: tuple[float, float]) -> Figure:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save(fig: Figure, path: Path) -> Path:
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=DPI)
+    return path
+
+
+def stride(t: np.ndarray, max_points: int) -> np.ndarray:
+    """Sample indices (at most ~``max_points``, always including the last) to keep plots fast."""
+    step = max(1, math.ceil(t.size / max_points))
+    idx = np.arange(0, t.size, step)
+    return idx if idx[-1] == t.size - 1 else np.append(idx, t.size - 1)
+
+
+def describe(meta: Mapping[str, Any]) -> str:
+    dt = meta.get("dt")
+    parts = [str(meta.get("algorithm", "?")), f"dt={dt:g}" if isinstance(dt, (int, float)) else "dt=?"]
+    parts.append(str(meta.get("method", "?")))
+    n = len(meta.get("followers") or [])
+    if n > FEW:
+        parts.append(f"{n} followers")
+    dim = int(meta.get("dim", 1) or 1)
+    if dim > 1:
+        parts.append(f"dim={dim}")
+    return ", ".join(parts)
+
+
+def follower_colours(n: int) -> list[Any]:
+    if n <= FEW:
+        return [f"C{i % 10}" for i in range(n)]
+    from matplotlib import colormaps
+
+    cmap = colormaps["viridis"]
+    return [cmap(i / max(n - 1, 1)) for i in range(n)]
+
+
+def band(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row: min, median, max over the finite columns (NaN where a row has none), without warnings."""
+    finite = np.isfinite(y)
+    some = finite.any(axis=1)
+    lo = np.where(some, np.min(np.where(finite, y, np.inf), axis=1), np.nan)
+    hi = np.where(some, np.max(np.where(finite, y, -np.inf), axis=1), np.nan)
+    med = np.full(y.shape[0], np.nan)
+    for k in np.flatnonzero(some):
+        med[k] = float(np.median(y[k, finite[k]]))
+    return lo, med, hi
+
+
+def draw_followers(ax: Axes, t: np.ndarray, y: np.ndarray, ids: Sequence[str], *, own: np.ndarray | None = None,
+                   lw: float = 1.2) -> None:
+    """One line per follower (``y`` is ``(T, N)``); ``own`` (same shape) dashed in the same colour.
+
+    Beyond :data:`FEW` followers: thin index-coloured lines, a grey min–max band and the median in red.
+    """
+    n = y.shape[1]
+    colours = follower_colours(n)
+    many = n > FEW
+    alpha = 1.0 if not many else max(0.15, min(0.6, 6.0 / n))
+    for i, fid in enumerate(ids):
+        ax.plot(t, y[:, i], color=colours[i], lw=0.6 if many else lw, alpha=alpha, label=None if many else fid)
+        if own is not None and not many:
+            ax.plot(t, own[:, i], color=colours[i], lw=0.9, ls="--")
+    if many:
+        lo, med, hi = band(y)
+        ax.fill_between(t, lo, hi, color="0.5", alpha=0.25, lw=0, label=f"followers min–max ({n})")
+        ax.plot(t, med, color="tab:red", lw=1.5, label="followers median")
+        if own is not None:
+            ax.plot(t, band(own)[1], color="tab:red", lw=1.0, ls="--", label="median (dashed signal)")
+
+
+def draw_ideal(ax: Axes, t: np.ndarray, y: np.ndarray, *, label: str = "ideal run") -> None:
+    """The ideal run, thin dashed grey: every follower when few, else its median."""
+    if y.shape[1] <= FEW:
+        for i in range(y.shape[1]):
+            ax.plot(t, y[:, i], color="0.4", ls="--", lw=0.8, label=label if i == 0 else None)
+    else:
+        ax.plot(t, band(y)[1], color="0.3", ls="--", lw=1.0, label=f"{label} (median)")
+
+
+def shade_faults(ax: Axes, faults: Mapping[str, Any] | None, *, t_min: float | None = None,
+                 t_max: float | None = None, label: bool = True) -> None:
+    """Partitions (orange) and crash/outage windows (red), with a red line at each crash, green at each restart."""
+    if not faults:
+        return
+    labelled: set[str] = set()
+
+    def once(name: str) -> str | None:
+        if not label or name in labelled:
+            return None
+        labelled.add(name)
+        return name
+
+    def clip(a: float, b: float) -> tuple[float, float] | None:
+        lo, hi = max(a, t_min) if t_min is not None else a, min(b, t_max) if t_max is not None else b
+        return (lo, hi) if hi > lo else None
+
+    end = t_max if t_max is not None else max((p["end"] for p in faults.get("partitions", [])), default=0.0)
+    named = label and len(faults.get("partitions", [])) + len(faults.get("crashes", [])) <= 6
+
+    def name(span: tuple[float, float], text: str, colour: str) -> None:
+        if named:
+            ax.text(span[0], 0.01, f" {text}", transform=ax.get_xaxis_transform(), ha="left", va="bottom",
+                    fontsize=6.5, color=colour, clip_on=True)
+
+    for p in faults.get("partitions", []):
+        span = clip(p["start"], p["end"])
+        if span:
+            ax.axvspan(*span, color=PARTITION_COLOUR, alpha=0.15, lw=0, label=once("partition"))
+            name(span, f"cut {p['label']}", "tab:brown")
+    for c in faults.get("crashes", []):
+        stop = c["end"] if c["end"] is not None else max(end, c["start"])
+        span = clip(c["start"], stop)
+        if span:
+            ax.axvspan(*span, color=CRASH_COLOUR, alpha=0.10, lw=0, label=once("crash / outage"))
+            name(span, f"{c['agent']} down", CRASH_COLOUR)
+        if clip(c["start"], c["start"] + 1e-12):
+            ax.axvline(c["start"], color=CRASH_COLOUR, lw=0.9)
+        if c["end"] is not None and clip(c["end"], c["end"] + 1e-12):
+            ax.axvline(c["end"], color=RESTART_COLOUR, lw=0.9, ls="--", label=once("restart"))
+
+
+def legend(ax: Axes, n_followers: int, **kw: Any) -> None:
+    """A legend unless it would list more than :data:`FEW` followers (then only the summary entries)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, ncol=2 if n_followers <= FEW else 1, loc="best", framealpha=0.8, **kw)
