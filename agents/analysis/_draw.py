@@ -20,12 +20,14 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["DPI", "FEW", "band", "describe", "draw_followers", "draw_ideal", "follower_colours", "legend",
-           "new_figure", "save", "shade_faults", "stride"]
+__all__ = ["DPI", "FEW", "MANY_POINTS", "band", "describe", "draw_followers", "draw_ideal", "follower_colours",
+           "legend", "new_figure", "save", "shade_faults", "stride"]
 
 DPI = 110
 FEW = 10
 """Up to this many followers are drawn one labelled colour each."""
+MANY_POINTS = 1500
+"""Samples per follower line beyond :data:`FEW` followers (their band and median use every sample)."""
 
 PARTITION_COLOUR, CRASH_COLOUR, RESTART_COLOUR = "tab:orange", "tab:red", "tab:green"
 
@@ -81,8 +83,9 @@ def band(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     lo = np.where(some, np.min(np.where(finite, y, np.inf), axis=1), np.nan)
     hi = np.where(some, np.max(np.where(finite, y, -np.inf), axis=1), np.nan)
     med = np.full(y.shape[0], np.nan)
-    for k in np.flatnonzero(some):
-        med[k] = float(np.median(y[k, finite[k]]))
+    if some.any():
+        rows = np.where(finite[some], y[some], np.nan)  # +-inf counts as no data here
+        med[some] = np.median(rows, axis=1) if finite[some].all() else np.nanmedian(rows, axis=1)
     return lo, med, hi
 
 
@@ -90,22 +93,29 @@ def draw_followers(ax: Axes, t: np.ndarray, y: np.ndarray, ids: Sequence[str], *
                    lw: float = 1.2) -> None:
     """One line per follower (``y`` is ``(T, N)``); ``own`` (same shape) dashed in the same colour.
 
-    Beyond :data:`FEW` followers: thin index-coloured lines, a grey min–max band and the median in red.
+    Beyond :data:`FEW` followers: thin index-coloured lines (one collection, at most :data:`MANY_POINTS` samples
+    each), under the grey min–max band and the red median (every sample).
     """
     n = y.shape[1]
     colours = follower_colours(n)
-    many = n > FEW
-    alpha = 1.0 if not many else max(0.15, min(0.6, 6.0 / n))
-    for i, fid in enumerate(ids):
-        ax.plot(t, y[:, i], color=colours[i], lw=0.6 if many else lw, alpha=alpha, label=None if many else fid)
-        if own is not None and not many:
-            ax.plot(t, own[:, i], color=colours[i], lw=0.9, ls="--")
-    if many:
-        lo, med, hi = band(y)
-        ax.fill_between(t, lo, hi, color="0.5", alpha=0.25, lw=0, label=f"followers min–max ({n})")
-        ax.plot(t, med, color="tab:red", lw=1.5, label="followers median")
-        if own is not None:
-            ax.plot(t, band(own)[1], color="tab:red", lw=1.0, ls="--", label="median (dashed signal)")
+    if n <= FEW:
+        for i, fid in enumerate(ids):
+            ax.plot(t, y[:, i], color=colours[i], lw=lw, label=fid)
+            if own is not None:
+                ax.plot(t, own[:, i], color=colours[i], lw=0.9, ls="--")
+        return
+    from matplotlib.collections import LineCollection
+
+    idx = stride(t, MANY_POINTS)
+    segments = np.stack([np.broadcast_to(t[idx, None], (idx.size, n)), y[idx]], axis=2).transpose(1, 0, 2)
+    ax.add_collection(LineCollection(list(segments), colors=colours, linewidths=0.6,
+                                     alpha=max(0.15, min(0.6, 8.0 / n)), zorder=2))
+    lo, med, hi = band(y)
+    ax.fill_between(t, lo, hi, color="0.5", alpha=0.25, lw=0, label=f"followers min–max ({n})", zorder=1)
+    ax.plot(t, med, color="tab:red", lw=1.5, label="followers median", zorder=3)
+    if own is not None:
+        ax.plot(t, band(own)[1], color="tab:red", lw=1.0, ls="--", label="median (dashed signal)", zorder=3)
+    ax.autoscale_view()
 
 
 def draw_ideal(ax: Axes, t: np.ndarray, y: np.ndarray, *, label: str = "ideal run") -> None:
@@ -162,4 +172,8 @@ def shade_faults(ax: Axes, faults: Mapping[str, Any] | None, *, t_min: float | N
 def legend(ax: Axes, n_followers: int, **kw: Any) -> None:
     """A legend unless it would list more than :data:`FEW` followers (then only the summary entries)."""
     if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7, ncol=2 if n_followers <= FEW else 1, loc="best", framealpha=0.8, **kw)
+        # "best" weighs every vertex of every line: slow (and warned about) with many lines or long runs
+        vertices = sum(len(line.get_xydata()) for line in ax.get_lines())
+        few = n_followers <= FEW
+        ax.legend(fontsize=7, ncol=2 if few else 1, loc="best" if vertices <= 40_000 else "upper right",
+                  framealpha=0.8, **kw)

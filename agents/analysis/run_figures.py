@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -18,12 +18,22 @@ from ._draw import FEW, band, describe, draw_followers, follower_colours, legend
 from .health import steady_window
 from .metrics import error_signals
 
-__all__ = ["plot_paths", "plot_tail"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["plot_paths", "plot_tail", "tail_figure"]
 
 
 def plot_tail(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], out: Path,
               ideal: Mapping[str, np.ndarray] | None = None, *, max_points: int = 20_000) -> Path | None:
     """``tail.png``: the error norms over the steady window, linear scale, ideal run dashed; ``None`` without data."""
+    fig = tail_figure(ts, meta, ideal, max_points=max_points)
+    return None if fig is None else save(fig, out / "tail.png")
+
+
+def tail_figure(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], ideal: Mapping[str, np.ndarray] | None = None,
+                *, max_points: int = 20_000) -> Figure | None:
+    """The figure of :func:`plot_tail` (one axes per error norm, x limited to the steady window), not saved."""
     t = time_array(ts)
     window = steady_window(t)
     errs = {k: e for k, e in error_signals(ts, meta.get("estimates")).items() if np.isfinite(e).any()}
@@ -54,7 +64,7 @@ def plot_tail(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], out: Path,
     note = "; dashed grey: ideal run" + (" (median)" if n > FEW else "") if ideal_errs else ""
     fig.suptitle(f"steady window: the last {window:g} s of {span:g} s (at most 20 s and half the run{note})\n"
                  f"{describe(meta)}", fontsize=11)
-    return save(fig, out / "tail.png")
+    return fig
 
 
 def plot_paths(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], out: Path,
