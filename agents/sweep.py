@@ -14,7 +14,7 @@ Cells average over seeds; ``ratio_to_ideal`` divides by the same quantity of the
 at the agents' tick (computed once, shared by every run). Writes ``sweep.csv`` (one row per run),
 ``sweep.json`` (grid, cells, runs, ideal) and the heat maps ``heatmap_tail_error.png``,
 ``heatmap_ratio_to_ideal.png``, ``heatmap_d_growth.png`` (diverged cells hatched, cells with warnings marked
-with a red triangle).
+with a red triangle), and ``report.md`` (:mod:`lftrack.agents.sweep_report`).
 """
 
 from __future__ import annotations
@@ -211,6 +211,9 @@ def _write(table: SweepTable, scenario: Scenario, duration: float, seeds: int) -
                 title=f"{scenario.name}: {title}",
                 diverged=[[c["diverged"] > 0 for c in table.cells if c["delay"] == d] for d in table.delays],
                 warned=[[c["warnings"] > 0 for c in table.cells if c["delay"] == d] for d in table.delays])
+    from lftrack.agents.sweep_report import write_sweep_report
+
+    write_sweep_report(table, scenario, duration=duration, seeds=seeds)
 
 
 def heatmap(values: np.ndarray, delays: list[float], losses: list[float], path: Path, *, title: str,

@@ -55,3 +55,27 @@ def test_bad_grids_are_refused(tmp_path: Path) -> None:
         sweep(sc, [0.0], [1.5], out=tmp_path)
     with pytest.raises(ValueError, match="delay"):
         sweep(sc, [-0.1], [0.0], out=tmp_path)
+
+
+def test_the_sweep_folder_has_a_report_and_marks_the_cells_with_warnings(tmp_path: Path) -> None:
+    """Half a second of delay on every link (20 s runs): the paper's law tracks worse than the consensus baseline on
+    the ideal graph (steady max 2.26 vs 1.93 over the last 10 s); without delay it does not."""
+    sc = scenarios.load("paper-first-order")
+    table = sweep(sc, [0.0, 0.5], [0.0], out=tmp_path, duration=20.0)
+    cells = {c["delay"]: c for c in table.cells}
+    assert "worse_than_baseline" in cells[0.5]["warning_codes"] and cells[0.5]["warnings"] == 1
+    assert "worse_than_baseline" not in cells[0.0]["warning_codes"]
+    with (tmp_path / "sweep.csv").open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["warnings"] for r in rows] == [r["warnings"] for r in table.runs]
+    summary = json.loads((tmp_path / "sweep.json").read_text())
+    assert summary["baseline"]["algorithm"] == "consensus-first-order" and summary["cells"][1]["warnings"] == 1
+    report = (tmp_path / "report.md").read_text()
+    sections = [line[3:] for line in report.splitlines() if line.startswith("## ")]
+    assert sections[:3] == ["Health", "Grid", "Parameters"] and sections[-1].startswith("Worst cells")
+    assert "- **worse_than_baseline** in 1 cell (e.g. delay 0.5 s" in report
+    assert "| 0.5 s | 3 ! |" in report  # the grid, marked (a 20 s run is its own tail window)
+    for name in ("heatmap_tail_error.png", "heatmap_ratio_to_ideal.png", "heatmap_d_growth.png"):
+        assert f"]({name})" in report
+    assert "## Worst cells (2 of 2)" in report and "| 0.5 | 0 | 3 | " in report
+    assert "`k1` | `1.0` | assumed" in report
