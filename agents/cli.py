@@ -1,8 +1,9 @@
-"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose``."""
+"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | scenarios | check``."""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -11,6 +12,28 @@ from typing import Any
 from lftrack.scenarios import ScenarioError
 
 __all__ = ["main"]
+
+ZENOH_CONFIG_ENV = "ZENOH_CONFIG"
+"""Zenoh's own variable for a configuration file (``zenoh.Config.DEFAULT_CONFIG_PATH_ENV``), used without -c."""
+
+DESCRIPTION = """\
+Distributed leader-follower tracking (Yan & Fang's input observers) as asynchronous agents over
+Eclipse Zenoh, held against the ideal graph. Every run leaves a run directory: report.md (health
+and warnings first), metrics.json, figures, time series."""
+
+EPILOG = """\
+SCENARIO is a TOML file or the name of a shipped scenario (lftrack scenarios lists them).
+
+examples:
+  lftrack scenarios                                  shipped scenarios, one a line
+  lftrack check my-scenario.toml                     validate a file and summarise it
+  lftrack simulate paper-first-order                 the ideal graph (reference simulator)
+  lftrack run paper-first-order --virtual            the agents in virtual time, with the file's faults
+  lftrack run paper-first-order                      one process per agent over Zenoh on this machine
+  lftrack sweep paper-first-order --jobs 2           delay x loss grid, heat maps and report.md
+
+Scenario keys: docs/scenarios.md. Zenoh flags (-e, -l, -c, --cfg, --mode) are those of zenoh's own
+tools; without -c/--config the file named by $ZENOH_CONFIG is used."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -26,6 +49,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RuntimeError as exc:  # a run that could not complete: the run directory says so too
         print(f"lftrack: {exc}", file=sys.stderr)
         return 1
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    from lftrack.agents.scenario_info import shipped_lines
+
+    print("\n".join(shipped_lines()))
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    from lftrack import scenarios
+    from lftrack.agents.scenario_info import check_text
+
+    print(check_text(scenarios.load(args.file)))  # a bad file: ScenarioError, exit 2 with the loader's message
+    return 0
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -210,7 +248,8 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
                    help="zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
     p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    p.add_argument("-c", "--config", help="zenoh configuration file")
+    p.add_argument("-c", "--config", help=f"zenoh configuration file (default: ${ZENOH_CONFIG_ENV} if set, as zenoh's "
+                   "own tools; else zenoh's defaults)")
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                    help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
 
@@ -218,12 +257,16 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
 def _zenoh_options(args: argparse.Namespace) -> Any:
     from lftrack.transport.zenoh_link import ZenohOptions
 
-    return ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
-                        cfg=args.cfg)
+    config = args.config or os.environ.get(ZENOH_CONFIG_ENV) or None  # -c wins over the environment, like zenoh
+    return ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=config, cfg=args.cfg)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lftrack", description=__doc__)
+    import lftrack
+
+    parser = argparse.ArgumentParser(prog="lftrack", description=DESCRIPTION, epilog=EPILOG,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"lftrack {lftrack.__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("simulate", help="ideal-graph reference run of a scenario")
@@ -258,10 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--delay", type=_floats, default=[0, 0.01, 0.05, 0.1, 0.2], help="constant delays, s (comma list)")
-    p.add_argument("--loss", type=_floats, default=[0, 0.1, 0.3, 0.5], help="Bernoulli loss probabilities (comma list)")
-    p.add_argument("--seeds", type=int, default=1, help="runs per cell with different seeds")
-    p.add_argument("--jobs", type=int, default=1, help="parallel worker processes")
+    p.add_argument("--delay", type=_floats, default=[0, 0.01, 0.05, 0.1, 0.2],
+                   help="constant delays in s, comma list (default: 0,0.01,0.05,0.1,0.2)")
+    p.add_argument("--loss", type=_floats, default=[0, 0.1, 0.3, 0.5],
+                   help="Bernoulli loss probabilities, comma list (default: 0,0.1,0.3,0.5)")
+    p.add_argument("--seeds", type=int, default=1, help="runs per cell with different seeds (default: 1)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default: 1)")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", help="sweep directory (default: runs/<scenario>-sweep-<time>)")
     p.set_defaults(handler=cmd_sweep)
@@ -290,6 +335,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
                         "(default none)")
     p.set_defaults(handler=cmd_collect)
+
+    p = sub.add_parser("scenarios", help="list the shipped scenarios, one a line")
+    p.set_defaults(handler=cmd_scenarios)
+
+    p = sub.add_parser("check", help="validate a scenario file and summarise it (exit 2 with the reason if it is bad)",
+                       description="Load FILE as lftrack would, then print its graph, reachability, parameters and "
+                                   "what the paper leaves open (its [assumed] table). Exit 2 with the loader's "
+                                   "message when the file is wrong.")
+    p.add_argument("file", metavar="FILE", help="a scenario file (.toml or .json), or the name of a shipped one")
+    p.set_defaults(handler=cmd_check)
     return parser
 
 

@@ -1,4 +1,5 @@
-"""A quiet one-line progress bar on stderr, throttled; silent when stderr is not a terminal unless forced."""
+"""A quiet one-line progress bar on stderr, throttled, with the time taken and an estimate of the time left (ETA,
+linear in the work done); silent when stderr is not a terminal unless forced (``LFTRACK_PROGRESS=1``)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,24 @@ import sys
 import time
 from typing import TextIO
 
-__all__ = ["Progress"]
+__all__ = ["Progress", "eta_seconds", "format_seconds"]
+
+
+def eta_seconds(elapsed: float, fraction: float) -> float | None:
+    """Seconds left when ``fraction`` of the work took ``elapsed`` seconds (linear); ``None`` too early to tell."""
+    if not 0.01 <= fraction < 1.0 or elapsed < 0.5:
+        return None
+    return elapsed * (1.0 - fraction) / fraction
+
+
+def format_seconds(seconds: float) -> str:
+    """``42s``, ``3m05s``, ``1h02m``."""
+    s = max(0, round(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
 class Progress:
@@ -32,7 +50,10 @@ class Progress:
         frac = min(done / self.total, 1.0)
         bar = "#" * int(30 * frac)
         tail = f" {extra}" if extra else ""
-        self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {now - self._start:6.1f}s{tail}")
+        elapsed = now - self._start
+        eta = eta_seconds(elapsed, frac)
+        left = f" ETA {format_seconds(eta):>6}" if eta is not None else " " * 11
+        self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {elapsed:6.1f}s{left}{tail}")
         self.stream.flush()
 
     def close(self) -> None:
