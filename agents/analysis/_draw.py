@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 __all__ = ["DPI", "FEW", "MANY_POINTS", "band", "describe", "draw_followers", "draw_ideal", "follower_colours",
-           "legend", "new_figure", "save", "shade_faults", "stride"]
+           "legend", "new_figure", "quiet_corner", "save", "shade_faults", "stride"]
 
 DPI = 110
 FEW = 10
@@ -170,10 +170,29 @@ def shade_faults(ax: Axes, faults: Mapping[str, Any] | None, *, t_min: float | N
 
 
 def legend(ax: Axes, n_followers: int, **kw: Any) -> None:
-    """A legend unless it would list more than :data:`FEW` followers (then only the summary entries)."""
+    """A legend (only the summary entries beyond :data:`FEW` followers) in the corner with the least data."""
     if ax.get_legend_handles_labels()[0]:
-        # "best" weighs every vertex of every line: slow (and warned about) with many lines or long runs
-        vertices = sum(len(line.get_xydata()) for line in ax.get_lines())
-        few = n_followers <= FEW
-        ax.legend(fontsize=7, ncol=2 if few else 1, loc="best" if vertices <= 40_000 else "upper right",
-                  framealpha=0.8, **kw)
+        ax.legend(fontsize=7, ncol=2 if n_followers <= FEW else 1, loc=quiet_corner(ax), framealpha=0.8, **kw)
+
+
+_CORNERS = {"upper right": (0.55, 0.6), "upper left": (0.0, 0.6), "lower left": (0.0, 0.0), "lower right": (0.55, 0.0)}
+
+
+def quiet_corner(ax: Axes, *, samples: int = 400) -> str:
+    """The corner of ``ax`` covered by the fewest line vertices (a few hundred per line): matplotlib's ``"best"``
+    weighs every vertex, which is slow with long runs (and warns about it)."""
+    to_axes = ax.transData + ax.transAxes.inverted()
+    counts = dict.fromkeys(_CORNERS, 0)
+    for line in ax.get_lines():
+        xy = np.asarray(line.get_xydata(), dtype=float)
+        if xy.ndim != 2 or xy.shape[0] == 0:
+            continue
+        xy = xy[:: max(1, xy.shape[0] // samples)]
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        if xy.size == 0:
+            continue
+        pts = to_axes.transform(xy)
+        for name, (x0, y0) in _CORNERS.items():
+            counts[name] += int(np.sum((pts[:, 0] >= x0) & (pts[:, 0] <= x0 + 0.45)
+                                       & (pts[:, 1] >= y0) & (pts[:, 1] <= y0 + 0.4)))
+    return min(_CORNERS, key=lambda name: counts[name])  # ties: upper right first

@@ -24,7 +24,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ._common import follower_array, follower_ids, leader_array, time_array
-from ._draw import DPI, FEW, band, describe, draw_followers, draw_ideal, legend, new_figure, save, shade_faults, stride
+from ._draw import (
+    DPI,
+    FEW,
+    band,
+    describe,
+    draw_followers,
+    draw_ideal,
+    legend,
+    new_figure,
+    quiet_corner,
+    save,
+    shade_faults,
+    stride,
+)
 from .metrics import error_signals
 
 if TYPE_CHECKING:
@@ -257,7 +270,7 @@ def _plot_errors(
         ax.set_ylabel(name.replace("_", " "), fontsize=9)
         ax.grid(True, which="major", alpha=0.3)
     if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(fontsize=7, ncol=min(6, n) if n <= FEW else 3)
+        axes[0].legend(fontsize=7, ncol=min(6, n) if n <= FEW else 3, loc=quiet_corner(axes[0]))
     axes[-1].set_xlabel("t [s]")
     note = "; dashed grey: ideal run" + (" (median)" if n > FEW else "") if ideal_errs else ""
     head = f"error norms, floored at {_ERROR_FLOOR:g} (dotted: 0.2, 0.05, 0.01{note})"

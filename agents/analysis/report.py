@@ -139,6 +139,8 @@ def health_section(metrics: Mapping[str, Any]) -> str | None:
         rates = growth.get("rate_per_follower", {})
         worst = max((f for f in rates if rates[f] is not None), key=lambda f: rates[f], default=None)
         value = "n/a" if worst is None else f"{rates[worst]:.3g} /s ({worst})"
+        unbounded = growth.get("unbounded") or []
+        value += f"; not slowing: {', '.join(unbounded)}" if unbounded else "; none both fast and not slowing"
         lines.append(f"| d_i growth rate, max (last {window:g} s) | {value} | >= {th.get('d_rate_per_s', 0):g} /s "
                      f"and not slowing (second half >= {th.get('d_deceleration', 0):g} x first half) |")
     timing = h.get("timing")

@@ -95,9 +95,10 @@ def plot_paths(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], out: Path,
         ax.plot(x[:, i, 0], x[:, i, 1], color=colours[i], lw=0.7 if many else 1.2,
                 alpha=max(0.25, min(0.7, 8.0 / n)) if many else 1.0, label=None if many else fid)
     first, last = _ends(x)
-    for where, marker in ((first, "o"), (last, "s")):
+    for where, marker, name in ((first, "o", "start"), (last, "s", "end")):
         ax.scatter(where[:, 0], where[:, 1], c=colours, marker=marker, s=18 if many else 30, edgecolors="black",
-                   linewidths=0.4, label="start" if marker == "o" else "end", zorder=4)
+                   linewidths=0.4, zorder=4)
+        ax.plot([], [], ls="none", marker=marker, markerfacecolor="0.7", markeredgecolor="black", label=name)
     ax.plot(*x0[0, :2], marker="o", color="black", ms=7, zorder=5)
     ax.plot(*x0[-1, :2], marker="s", color="black", ms=7, zorder=5)
     ax.set_aspect("equal", adjustable="datalim")

@@ -16,18 +16,12 @@ from lftrack.agents.simulate import simulate_to_dir
 
 from .synthetic import RunFactory
 
-PLANE_20 = {
-    "name": "plane-20", "algorithm": "first-order", "dim": 2, "duration": 10.0,
-    "graph": {"builder": "random", "followers": 20, "extra_edges": 8, "seed": 2, "leader_to": [1, 7]},
-    "leader": {"input": [{"kind": "sine", "frequency": 0.1}, {"kind": "sine", "frequency": 0.1, "phase": 1.5708}]},
-    "initial": {"x": [[0.0, 0.0]] + [[np.cos(k), np.sin(2 * k)] for k in range(20)]},
-}
-
 
 def test_a_dim_2_scenario_with_20_followers_on_a_random_graph_gets_every_figure(tmp_path: Path) -> None:
-    sc = scenarios.parse(PLANE_20, "plane-20")
+    sc = scenarios.load("plane-random-20")  # shipped: dim 2, 20 followers, a random graph
+    assert sc.dim == 2 and sc.graph.n == 20
     out = tmp_path / "run"
-    simulate_to_dir(sc, out, dt=0.01, method="euler")
+    simulate_to_dir(sc, out, dt=0.01, method="euler", duration=10.0)
     pngs = {p.name for p in out.glob("*.png")}
     assert pngs == {"figure3.png", "figure3a_position.png", "figure3b_u0_estimation.png", "figure3c_x0_estimation.png",
                     "figure3d_input.png", "adaptive_gain.png", "errors.png", "tail.png", "paths_xy.png", "graph.png"}
