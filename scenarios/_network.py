@@ -55,7 +55,6 @@ _DELAYS: dict[str, tuple[type, tuple[str, ...]]] = {
 _LOSSES: dict[str, tuple[type, tuple[str, ...]]] = {
     "bernoulli": (Bernoulli, ("p",)), "gilbert_elliott": (GilbertElliott, ("p_gb", "p_bg", "loss_good", "loss_bad"))}
 _GE_DEFAULTS = {"loss_good": 0.0, "loss_bad": 1.0}
-_LINK_KEYS = {"delay", "jitter", "loss", "duplicate"}
 
 
 def _build(t: Table, name: str, make: Callable[[], T]) -> T:
@@ -89,7 +88,7 @@ def _link_fields(t: Table) -> dict[str, Any]:
         out["loss"] = _law(t, "loss", _LOSSES, "bernoulli")
     for name in ("jitter", "duplicate"):
         if t.has(name):
-            out[name] = t.number(name, minimum=0.0)
+            out[name] = t.get(name)
     return out
 
 
@@ -117,8 +116,8 @@ def _agent_list(t: Table, key: str, value: Any, agents: list[str], *, size: int 
 
 
 def _partition(t: Table, agents: list[str]) -> Partition:
-    t.refuse_unknown({"start", "end", "links", "groups", "directed"})
-    start, end = t.number("start", required=True, minimum=0.0), t.number("end", required=True)
+    t.refuse_unknown()
+    start, end = t.get("start"), t.get("end")
     if end <= start:
         raise t.error("end", f"a partition window [start, end) needs end > start, got [{start}, {end})")
     if t.has("links") == t.has("groups"):
@@ -127,9 +126,7 @@ def _partition(t: Table, agents: list[str]) -> Partition:
     value = t.raw(which)
     if not isinstance(value, list) or not value:
         raise t.error(which, f"expected a non-empty list of lists of agents, got {value!r}")
-    directed = t.raw("directed", False)
-    if not isinstance(directed, bool):
-        raise t.error("directed", f"expected true or false, got {directed!r}")
+    directed = t.get("directed")
     lists = tuple(_agent_list(t, f"{which}[{i}]", v, agents, size=2 if which == "links" else None,
                               wildcard=which == "links") for i, v in enumerate(value))
     if which == "links":
@@ -138,15 +135,12 @@ def _partition(t: Table, agents: list[str]) -> Partition:
 
 
 def _crash(t: Table, agents: list[str]) -> Crash:
-    t.refuse_unknown({"agent", "at", "restart", "resume"})
-    agent, at = _agent(t, "agent", agents), t.number("at", required=True, minimum=0.0)
-    restart = t.number("restart") if t.has("restart") else None
+    t.refuse_unknown()
+    agent, at = _agent(t, "agent", agents), t.get("at")
+    restart = t.get("restart")
     if restart is not None and restart <= at:
         raise t.error("restart", f"restart must come after the crash at {at}, got {restart}")
-    resume = t.raw("resume", False)
-    if not isinstance(resume, bool):
-        raise t.error("resume", f"expected true (keep the state) or false (fresh start), got {resume!r}")
-    return Crash(agent, at, restart, resume)
+    return Crash(agent, at, restart, t.get("resume"))
 
 
 def parse_network(spec: Mapping[str, Any], *, agents: Sequence[str], source: str) -> FaultModel:
@@ -156,20 +150,20 @@ def parse_network(spec: Mapping[str, Any], *, agents: Sequence[str], source: str
     """
     agents = list(agents)
     top = Table(source, spec, "network")
-    top.refuse_unknown({"seed", "default", "link", "partition", "crash", "clock_offset"})
-    seed = top.integer("seed", minimum=0) if top.has("seed") else None
+    top.refuse_unknown()
+    seed = top.get("seed")
     default_t = top.table("default")
-    default_t.refuse_unknown(_LINK_KEYS)
+    default_t.refuse_unknown()
     default = _build(default_t, "", lambda: LinkFaults(**_link_fields(default_t)))
     rules = []
     for t in _entries(top, "link"):
-        t.refuse_unknown({"src", "dst", *_LINK_KEYS})
+        t.refuse_unknown()
         src, dst = (_agent(t, k, agents, wildcard=True) if t.has(k) else "*" for k in ("src", "dst"))
         rule = LinkRule(src, dst, **_link_fields(t))
         _build(t, "", lambda rule=rule: rule.apply(LinkFaults()))  # validates the overridden values
         rules.append(rule)
     offsets_t = top.table("clock_offset")
-    offsets = {_agent(offsets_t, a, agents, value=a): offsets_t.number(a) for a in offsets_t.data}
+    offsets = {_agent(offsets_t, a, agents, value=a): offsets_t.get(a, required=True) for a in offsets_t.data}
     crashes = tuple(_crash(t, agents) for t in _entries(top, "crash"))
     for a in {c.agent for c in crashes}:
         times = sorted(((c.at, c.restart) for c in crashes if c.agent == a), key=lambda w: w[0])

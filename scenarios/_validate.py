@@ -1,13 +1,38 @@
-"""Small typed readers over a TOML table that raise :class:`ScenarioError` naming file, key and expectation."""
+"""Small typed readers over a TOML table that raise :class:`ScenarioError` naming file, key and expectation.
+
+A table the schema declares (:mod:`lftrack.scenarios._schema`) is *tracked*: :meth:`Table.get` reads a key with the
+type, limits and default declared there, :meth:`Table.refuse_unknown` allows exactly the declared keys, and reading
+an undeclared key, or one with another default than the declared one, raises
+:class:`~lftrack.scenarios._schema.SchemaError` (a bug in lftrack, not in the file). :func:`record_reads` collects
+the paths read, so a test can show that every declared key is read by the loader.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ScenarioError", "Table"]
+from lftrack.scenarios import _schema
+from lftrack.scenarios._schema import REQUIRED, SchemaError
+
+__all__ = ["ScenarioError", "Table", "record_reads"]
+
+_UNSET: Any = object()
+_RECORDERS: list[set[str]] = []
+
+
+@contextmanager
+def record_reads() -> Iterator[set[str]]:
+    """Collect the (normalised) paths of every key read from tracked tables inside the ``with`` block."""
+    paths: set[str] = set()
+    _RECORDERS.append(paths)
+    try:
+        yield paths
+    finally:
+        _RECORDERS.remove(paths)
 
 
 class ScenarioError(ValueError):
@@ -26,6 +51,47 @@ class Table:
         if not isinstance(data, Mapping):
             raise self.error("", f"expected a table, got {type(data).__name__}")
         self.data = data
+        self.tracked = _schema.is_table(path)
+
+    def _declared(self, name: str) -> _schema.Key | None:
+        """The schema's key ``name`` of a tracked table (recorded as read); ``None`` in an untracked one."""
+        if not self.tracked:
+            return None
+        key = _schema.lookup(self.key(name))
+        if key is None:
+            raise SchemaError(f"{self.key(name)} is not declared in lftrack.scenarios._schema; declare it there")
+        for paths in _RECORDERS:
+            paths.add(key.path)
+        return key
+
+    def default(self, name: str) -> Any:
+        """The declared default of ``name`` (``None`` when it has none or is required)."""
+        key = self._declared(name)
+        return None if key is None or key.default is REQUIRED else key.default
+
+    def get(self, name: str, *, required: bool | None = None, default: Any = _UNSET) -> Any:
+        """Read the scalar ``name`` as the schema declares it; ``None`` if it is optional, absent and has no default.
+
+        ``required`` and ``default`` override the declaration where it depends on other keys (``graph.followers``
+        is required with ``edges``; ``name`` defaults to the file name).
+        """
+        key = self._declared(name)
+        if key is None or key.kind not in _schema.SCALARS:
+            raise SchemaError(f"{self.key(name)}: Table.get reads declared scalars {_schema.SCALARS}, not "
+                              f"{None if key is None else key.kind!r}")
+        value = key.default if default is _UNSET else default
+        needed = (value is REQUIRED) if required is None else required
+        value = None if value is REQUIRED else value
+        if not needed and value is None and name not in self.data:
+            return None
+        if key.kind == "string":
+            return self.string(name, value, choices=key.choices, required=needed)
+        if key.kind == "integer":
+            return self.integer(name, value, minimum=None if key.minimum is None else int(key.minimum),
+                                required=needed)
+        if key.kind == "bool":
+            return self.boolean(name, value, required=needed)
+        return self.number(name, value, minimum=key.minimum, positive=key.positive, required=needed)
 
     def key(self, name: str) -> str:
         return f"{self.path}.{name}" if self.path else name
@@ -35,9 +101,11 @@ class Table:
         return ScenarioError(self.source, where, message)
 
     def has(self, name: str) -> bool:
+        self._declared(name)
         return name in self.data
 
     def table(self, name: str, *, required: bool = False) -> Table:
+        self._declared(name)
         if name not in self.data:
             if required:
                 raise self.error(name, "missing table")
@@ -45,6 +113,10 @@ class Table:
         return Table(self.source, self.data[name], self.key(name))
 
     def raw(self, name: str, default: Any = None, *, required: bool = False) -> Any:
+        key = self._declared(name)
+        if (key is not None and default is not None and key.default is not None and key.default is not REQUIRED
+                and key.default_doc is None and not _same(default, key.default)):
+            raise SchemaError(f"{self.key(name)}: read with default {default!r}, declared {key.default!r}")
         if name not in self.data:
             if required:
                 raise self.error(name, "missing")
@@ -95,7 +167,24 @@ class Table:
             raise self.error(name, f"every entry must be >= {minimum}, got {value!r}")
         return arr
 
-    def refuse_unknown(self, allowed: set[str]) -> None:
+    def boolean(self, name: str, default: bool | None = None, *, required: bool = False) -> bool:
+        value = self.raw(name, default, required=required)
+        if not isinstance(value, bool):
+            raise self.error(name, f"expected true or false, got {value!r}")
+        return value
+
+    def refuse_unknown(self, allowed: Iterable[str] | None = None, *, extra: Iterable[str] = ()) -> None:
+        """Refuse keys not in ``allowed`` (default: the keys the schema declares for this table) nor ``extra``."""
+        if allowed is None:
+            allowed = {k.name for k in _schema.children(self.path) if k.name != "*"}
+        allowed = set(allowed) | set(extra)
         unknown = sorted(set(self.data) - allowed)
         if unknown:
             raise self.error(unknown[0], f"unknown key; allowed here: {sorted(allowed)}")
+
+
+def _same(a: Any, b: Any) -> bool:
+    try:
+        return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+    except (TypeError, ValueError):
+        return a == b

@@ -18,9 +18,10 @@ import numpy as np
 from lftrack.agents.core import graph as graphs
 from lftrack.agents.core.algorithms import Algorithm, AlgorithmError, get_algorithm
 from lftrack.agents.core.leader import LeaderModel
-from lftrack.agents.core.params import REMEDIES, Params, Remedy
+from lftrack.agents.core.params import Params, Remedy
 from lftrack.agents.core.profiles import ProfileError, profile_from_spec
-from lftrack.agents.core.reference import METHODS, Problem
+from lftrack.agents.core.reference import Problem
+from lftrack.scenarios import _schema
 from lftrack.scenarios._network import parse_network
 from lftrack.scenarios._validate import ScenarioError, Table
 from lftrack.transport.faults import FaultModel
@@ -29,13 +30,14 @@ __all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings",
            "resolve", "shipped"]
 
 SHIPPED_DIR = Path(__file__).parent
-TOP_KEYS = {"name", "description", "algorithm", "duration", "dim", "graph", "params", "leader",
-            "initial", "simulation", "runtime", "network", "assumed"}
-BUILDERS = ("ring", "line", "star", "complete", "grid", "random")
+TOP_KEYS = {k.name for k in _schema.children("")}
+BUILDERS = next(k for k in _schema.KEYS if k.path == "graph.builder").choices
 
 
 @dataclass(frozen=True)
 class SimulationSettings:
+    """The reference simulator's settings (``[simulation]``; defaults as declared in the schema)."""
+
     dt: float = 1e-3
     method: str = "rk4"
     record_dt: float = 0.01
@@ -119,21 +121,21 @@ def load(name_or_path: str | Path) -> Scenario:
 
 def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     top = Table(source, data)
-    top.refuse_unknown(TOP_KEYS)
+    top.refuse_unknown()
     try:
-        algorithm = get_algorithm(top.string("algorithm", required=True))
+        algorithm = get_algorithm(top.get("algorithm"))
     except AlgorithmError as exc:
         raise top.error("algorithm", str(exc)) from None
-    dim = top.integer("dim", 1, minimum=1)
+    dim = top.get("dim")
     if dim > 3:
         raise top.error("dim", f"positions have 1, 2 or 3 components, got {dim}")
     graph = _graph(top.table("graph", required=True))
     n = graph.n
     leader_t = top.table("leader", required=True)
-    leader_t.refuse_unknown({"input"})
+    leader_t.refuse_unknown()
     profiles = _profiles(leader_t, dim)
     initial = top.table("initial", required=True)
-    initial.refuse_unknown({"x", "v"})
+    initial.refuse_unknown()
     x = _initial(initial, "x", n, dim)
     v = _initial(initial, "v", n, dim) if algorithm.order == 2 or initial.has("v") else None
     if algorithm.order == 2 and v is None:
@@ -145,30 +147,33 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         raise ScenarioError(source, "graph", str(exc)) from None
     faults = parse_network(top.raw("network", {}), agents=["leader", *graph.ids], source=source)
     return Scenario(
-        name=top.string("name", Path(source).stem),
+        name=top.get("name", default=Path(source).stem),
         source=source,
-        description=top.string("description", ""),
+        description=top.get("description"),
         algorithm=algorithm,
         graph=graph,
         params=_params(top.table("params"), n, algorithm),
         leader=leader,
         x_init=x[1:],
         v_init=None if v is None else v[1:],
-        duration=top.number("duration", 60.0, positive=True),
+        duration=top.get("duration"),
         simulation=_simulation(top.table("simulation")),
         runtime=_runtime(top.table("runtime"), graph.ids),
         faults=faults,
-        assumed=dict(top.raw("assumed", {})),
+        assumed=_assumed(top.table("assumed")),
         raw=data,
     )
 
 
+def _assumed(t: Table) -> dict[str, Any]:
+    return {name: t.raw(name) for name in t.data}
+
+
 def _graph(t: Table) -> graphs.Graph:
-    t.refuse_unknown({"followers", "edges", "builder", "leader_weights", "leader_to", "rows", "cols",
-                      "extra_edges", "seed"})
+    t.refuse_unknown()
     try:
         if t.has("edges"):
-            n = t.integer("followers", required=True, minimum=1)
+            n = t.get("followers", required=True)
             edges = t.raw("edges")
             if not isinstance(edges, list) or not all(isinstance(e, list) for e in edges):
                 raise t.error("edges", "expected a list of [i, j] or [i, j, weight] (followers 1..N)")
@@ -177,16 +182,15 @@ def _graph(t: Table) -> graphs.Graph:
                 raise t.error("edges", "every edge is [i, j] or [i, j, weight]")
             b = t.numbers("leader_weights", length=n, minimum=0.0, required=True)
             return graphs.from_edges(n, zero_based, b)
-        builder = t.string("builder", required=True, choices=BUILDERS)
-        leader_to = [i - 1 for i in t.numbers("leader_to", default=[1]).astype(int)]
+        builder = t.get("builder", required=True)
+        leader_to = [i - 1 for i in t.numbers("leader_to", default=t.default("leader_to")).astype(int)]
         if builder == "grid":
-            g = graphs.grid(t.integer("rows", required=True, minimum=1),
-                            t.integer("cols", required=True, minimum=1), leader_to)
+            g = graphs.grid(t.get("rows", required=True), t.get("cols", required=True), leader_to)
         elif builder == "random":
-            g = graphs.random_connected(t.integer("followers", required=True, minimum=1),
-                                        t.integer("extra_edges", 0, minimum=0), t.integer("seed", 0), leader_to)
+            g = graphs.random_connected(t.get("followers", required=True), t.get("extra_edges"), t.get("seed"),
+                                        leader_to)
         else:
-            g = getattr(graphs, builder)(t.integer("followers", required=True, minimum=1), leader_to)
+            g = getattr(graphs, builder)(t.get("followers", required=True), leader_to)
         if t.has("leader_weights"):
             g = graphs.Graph(g.A, t.numbers("leader_weights", length=g.n, minimum=0.0))
         return g
@@ -218,39 +222,32 @@ def _initial(t: Table, name: str, n: int, dim: int) -> np.ndarray:
 
 
 def _params(t: Table, n: int, algorithm: Algorithm) -> Params:
-    t.refuse_unknown({*Params.COMMON, *algorithm.parameters})
-    tau_raw = t.raw("tau", 1.0)
-    tau: Any = (t.numbers("tau", length=n, minimum=0.0) if isinstance(tau_raw, list)
-                else t.number("tau", 1.0, positive=True))
+    t.refuse_unknown(extra=algorithm.parameters)
+    tau: Any = (t.numbers("tau", length=n, minimum=0.0) if isinstance(t.raw("tau"), list)
+                else t.number("tau", t.default("tau"), positive=True))
     if isinstance(tau, np.ndarray) and np.any(tau <= 0):
         raise t.error("tau", f"every tau_i must be > 0, got {tau.tolist()}")
     remedy_t = t.table("remedy")
-    remedy_t.refuse_unknown({"kind", "width", "leak"})
+    remedy_t.refuse_unknown()
     try:
-        remedy = Remedy(remedy_t.string("kind", "none", choices=REMEDIES),
-                        remedy_t.number("width", 0.0, minimum=0.0), remedy_t.number("leak", 0.0, minimum=0.0))
+        remedy = Remedy(remedy_t.get("kind"), remedy_t.get("width"), remedy_t.get("leak"))
     except ValueError as exc:
         raise remedy_t.error("", str(exc)) from None
-    return Params(k1=t.number("k1", 1.0, positive=True), k2=t.number("k2", 2.0, positive=True),
-                  l=t.number("l", 1.0, positive=True), c=t.number("c", 0.5, positive=True), tau=tau,
-                  d0=t.number("d0", 0.0, minimum=0.0), remedy=remedy,
-                  extra={k: t.number(k, default) for k, default in algorithm.parameters.items()})
+    return Params(k1=t.get("k1"), k2=t.get("k2"), l=t.get("l"), c=t.get("c"), tau=tau, d0=t.get("d0"), remedy=remedy,
+                  extra={k: t.get(k, default=default) for k, default in algorithm.parameters.items()})
 
 
 def _simulation(t: Table) -> SimulationSettings:
-    t.refuse_unknown({"dt", "method", "record_dt"})
-    return SimulationSettings(t.number("dt", 1e-3, positive=True), t.string("method", "rk4", choices=METHODS),
-                              t.number("record_dt", 0.01, positive=True))
+    t.refuse_unknown()
+    return SimulationSettings(t.get("dt"), t.get("method"), t.get("record_dt"))
 
 
 def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
-    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed", "max_age"})
+    t.refuse_unknown()
     rates_t = t.table("rates")
     rates_t.refuse_unknown({"leader", *ids})
-    rates = {k: rates_t.number(k, positive=True) for k in rates_t.data}
-    jitter = t.number("jitter", 0.0, minimum=0.0)
+    rates = {k: rates_t.get(k, required=True) for k in rates_t.data}
+    jitter = t.get("jitter")
     if jitter >= 1:
         raise t.error("jitter", f"tick jitter is a fraction of the period in [0, 1), got {jitter}")
-    max_age = t.number("max_age", positive=True) if t.has("max_age") else None
-    return RuntimeSettings(t.number("rate_hz", 100.0, positive=True), rates, jitter,
-                           t.number("speed", 1.0, positive=True), max_age)
+    return RuntimeSettings(t.get("rate_hz"), rates, jitter, t.get("speed"), t.get("max_age"))
