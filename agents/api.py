@@ -107,8 +107,9 @@ def _real(sc: Scenario, model: FaultModel | None, duration: float | None, seed: 
 def simulate(scenario: Scenario | str | Path, *, out: str | Path | None = None, dt: float | None = None,
              method: str | None = None, duration: float | None = None) -> RunResult:
     """The ideal-graph reference run (instant, lossless exchange), with the scenario's integrator unless given."""
+    from lftrack.agents.analysis.health import assess
     from lftrack.agents.analysis.metrics import compute_metrics
-    from lftrack.agents.simulate import ideal_run, simulate_to_dir
+    from lftrack.agents.simulate import baseline_run, ideal_run, simulate_to_dir
 
     sc = _scenario(scenario)
     if out is not None:
@@ -116,7 +117,10 @@ def simulate(scenario: Scenario | str | Path, *, out: str | Path | None = None, 
         ts, _ = load_npz(Path(out) / "timeseries.npz")
         return RunResult(sc, metrics, ts, {}, path=Path(out))
     ts, meta = ideal_run(sc, dt=dt, method=method, duration=duration)
-    return RunResult(sc, compute_metrics(ts, meta), ts, {})
+    metrics = compute_metrics(ts, meta)
+    baseline = baseline_run(sc, dt=meta["dt"], method=meta["method"], duration=meta["duration"])
+    metrics["health"] = assess(ts, metrics, meta, baseline=baseline)  # as in metrics.json
+    return RunResult(sc, metrics, ts, {})
 
 
 def run_virtual(scenario: Scenario | str | Path, *, seed: int = 0, duration: float | None = None,

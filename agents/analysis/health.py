@@ -213,7 +213,7 @@ def assess(ts: Mapping[str, np.ndarray], metrics: Mapping[str, Any], meta: Mappi
     missing = _missing(ts, meta, ids, window)
     if missing:
         warn("missing_data", f"no data for part of the last {window:g} s that no injected crash explains: " + ", ".join(
-            f"{f} {100 * share:.0f}%" for f, share in missing.items()) + " (crashed for good, silent, or cut off)")
+            f"{f} {100 * share:.2g}%" for f, share in missing.items()) + " (crashed for good, silent, or cut off)")
     growth = _d_growth(ts, ids, window)
     if growth and growth["unbounded"]:
         worst = max(growth["unbounded"], key=lambda f: growth["rate_per_follower"][f])

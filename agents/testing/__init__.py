@@ -7,6 +7,7 @@ point) gives the fixture ``lftrack_run``, a wrapper around :func:`run`::
         result = lftrack_run("paper-first-order", faults={"default": {"loss": 0.2}}, duration=40)
         assert tail_error(result) < 1.0
         assert result.events("peer_lost") == []
+        assert health_warnings(result, ignore=["d_unbounded"]) == []
 
 ``faults`` is ``None`` (the scenario's own ``[network]`` table), a ``[network]``-style dict, or a
 :class:`~lftrack.transport.faults.FaultModel` (``FaultModel.none()`` for a clean network).
@@ -23,8 +24,8 @@ from lftrack.agents.analysis.metrics import error_signals, tail_per_follower
 from lftrack.agents.api import RunResult, resolve_faults
 from lftrack.agents.api import run_scenario as run
 
-__all__ = ["RunResult", "d_growth", "loss_rate", "ratio_to_ideal", "resolve_faults", "run", "tail_error",
-           "tracking_error", "window_error"]
+__all__ = ["RunResult", "d_growth", "health_warnings", "loss_rate", "ratio_to_ideal", "resolve_faults", "run",
+           "tail_error", "tracking_error", "window_error"]
 
 
 def tracking_error(result: RunResult, followers: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -88,6 +89,16 @@ def ratio_to_ideal(result: RunResult) -> float:
 def d_growth(result: RunResult) -> float:
     """Growth of ``max_i d_i`` over the metrics' tail window (``metrics["d"]["growth_last_tail"]``)."""
     return float(max(result.metrics["d"]["growth_last_tail"]))
+
+
+def health_warnings(result: RunResult, *, ignore: Sequence[str] = ()) -> list[str]:
+    """The codes of the run's health warnings (``metrics["health"]``, as in ``status.json`` and ``report.md``),
+    without those in ``ignore``: ``assert health_warnings(result, ignore=["d_unbounded"]) == []``."""
+    health = result.metrics.get("health")
+    if health is None:
+        raise ValueError("these metrics carry no health (metrics['health']); analyse the run with "
+                         "lftrack.agents.runtime.results.analyse_run")
+    return [w["code"] for w in health["warnings"] if w["code"] not in ignore]
 
 
 def loss_rate(result: RunResult, src: str | None = None, dst: str | None = None) -> float:

@@ -6,10 +6,13 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
+import lftrack
 from lftrack.agents.analysis.timeseries_io import load_npz
+from lftrack.agents.testing import health_warnings
 from lftrack.scenarios import resolve
 
 pytestmark = pytest.mark.timeout(240)
@@ -78,3 +81,14 @@ def test_the_fault_windows_are_saved_with_the_time_series_and_every_figure_is_dr
     assert meta["faults"]["crashes"] == [{"agent": "f3", "start": 6.0, "end": 8.0, "kind": "crash", "resume": False}]
     for name in ("figure3.png", "errors.png", "adaptive_gain.png", "tail.png", "graph.png"):
         assert (faulted / name).stat().st_size > 5000, name
+
+
+def test_health_warnings_in_your_own_tests(lftrack_run: Any) -> None:
+    """Half a second of delay on every link: worse than the consensus baseline (as in the sweep test)."""
+    slow = lftrack_run("paper-first-order", faults={"default": {"delay": 0.5}}, duration=20.0)
+    assert "worse_than_baseline" in health_warnings(slow)
+    assert "worse_than_baseline" not in health_warnings(slow, ignore=["worse_than_baseline"])
+    clean = lftrack_run("paper-first-order", faults={}, duration=20.0)
+    assert "worse_than_baseline" not in health_warnings(clean)
+    ideal = lftrack.simulate("paper-first-order", dt=0.01, method="euler", duration=10.0)
+    assert ideal.metrics["health"]["baseline"]["algorithm"] == "consensus-first-order"
