@@ -74,4 +74,6 @@ def test_a_paused_follower_resumes_without_a_jump(tmp_path: Path) -> None:
     stats = [r for r in read_records(telemetry / "f3.telemetry") if r.get("k") == "stats"][-1]
     assert stats["late_steps"] >= 4.0 / 0.005  # split into sub-steps of at most one 5 ms period, counted
     metrics = json.loads((out / "metrics.json").read_text())
-    assert metrics["network"]["agents"]["f3"]["ticks"] > 0
+    assert metrics["network"]["agents"]["f3"]["late_substeps"] == stats["late_steps"]
+    assert metrics["health"]["timing"]["f3"]["late_substeps"] == stats["late_steps"]
+    assert "late sub-steps" in (out / "report.md").read_text()  # the report shows the late ticks
