@@ -39,7 +39,7 @@ from lftrack.agents.core.params import Params
 __all__ = ["DEFAULT_DISCRETIZATION", "DISCRETIZATIONS", "Step", "implicit_switching"]
 
 DISCRETIZATIONS = ("explicit", "implicit")
-DEFAULT_DISCRETIZATION = "implicit"  # for distributed runs; measured in BENCHMARKS.md ("Long runs")
+DEFAULT_DISCRETIZATION = "explicit"  # as printed; "implicit" is opt-in (BENCHMARKS.md, "Long runs": why)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.timeout(240)
 
 
 def simulate(tmp_path: Path, name: str, *args: str) -> tuple[subprocess.CompletedProcess[str], Path]:
-    """The paper's first-order scenario with the sgn terms as printed (explicit): the implicit default settles d_i."""
+    """The paper's first-order scenario, the sgn terms as printed (explicit; implicit would settle d_i)."""
     out = tmp_path / name
     shipped = scenarios.resolve("paper-first-order").read_text()
     scenario = tmp_path / "explicit.toml"

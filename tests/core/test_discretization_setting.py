@@ -1,4 +1,4 @@
-"""``[runtime] discretization``: validated, implicit by default, carried to every agent and to the same-tick
+"""``[runtime] discretization``: validated, explicit by default, carried to every agent and to the same-tick
 Euler reference, round-tripped by scenario_spec; RK4 ideal runs stay as printed."""
 
 from __future__ import annotations
@@ -23,11 +23,11 @@ def _with_runtime_line(tmp_path: Path, line: str) -> Path:
     return tmp_path / "s.toml"
 
 
-def test_default_is_implicit_and_bad_values_are_refused(tmp_path: Path) -> None:
-    assert scenarios.RuntimeSettings().discretization == "implicit"
-    assert scenarios.load(_with_runtime_line(tmp_path, "")).runtime.discretization == "implicit"
-    assert scenarios.load(_with_runtime_line(tmp_path, 'discretization = "explicit"')).runtime.discretization == \
-        "explicit"
+def test_default_is_explicit_and_bad_values_are_refused(tmp_path: Path) -> None:
+    assert scenarios.RuntimeSettings().discretization == "explicit"
+    assert scenarios.load(_with_runtime_line(tmp_path, "")).runtime.discretization == "explicit"
+    assert scenarios.load(_with_runtime_line(tmp_path, 'discretization = "implicit"')).runtime.discretization == \
+        "implicit"
     with pytest.raises(scenarios.ScenarioError) as info:
         scenarios.load(_with_runtime_line(tmp_path, 'discretization = "trapezoidal"'))
     assert info.value.key == "runtime.discretization" and "implicit" in str(info.value)

@@ -46,8 +46,9 @@ def test_paper_scenario_over_zenoh_tracks_and_stays_close_to_ideal(tmp_path: Pat
     metrics = run_to_dir(scenario, out, speed=SPEED)
     assert json.loads((out / "status.json").read_text())["state"] == "complete"
     ts, _ = load_npz(out / "timeseries.npz")
-    err = np.nanmax(np.abs(ts["x"] - ts["x0"][:, None, :]), axis=(1, 2))
-    t = ts["t"]
+    gap = np.abs(ts["x"] - ts["x0"][:, None, :])
+    heard = np.isfinite(gap).any(axis=(1, 2))  # grid rows before any agent's first tick hold no value at all
+    err, t = np.nanmax(gap[heard], axis=(1, 2)), ts["t"][heard]
     final = err[t >= t[-1] - 5.0].max()
     assert final < final_bound, f"tracking error over the last 5 s: {final:.3f}"  # every follower tracks
     assert final < 0.35 * err[t <= 1.0].max()  # and it came down from the initial offsets
