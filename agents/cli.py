@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -56,8 +57,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from lftrack.agents.runtime.launch import run_to_dir
 
-        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed)
+        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed, run=args.run,
+                             config=args.config, cfg=args.cfg)
     print(summary_table(metrics))
+    _warn_if_attacked(metrics)
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
         print(f"deviation from the ideal run of the same tick: x max {dev['max']:.3e}, rms {dev['rms']:.3e}")
@@ -75,9 +78,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
     zopts = _zenoh_options(args)
-    opts = AgentOptions(run=args.run, agent_id=args.id, out=Path(args.out), t0=args.t0, speed=args.speed,
-                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed)
     try:
+        opts = AgentOptions(run=_run_id(args, "agent"), agent_id=args.id, out=Path(args.out), t0=args.t0,
+                            speed=args.speed, duration=args.duration, start_timeout=args.start_timeout, seed=args.seed,
+                            start_token=_start_token())
         return asyncio.run(agent_main(scenario, opts, zopts))
     except (ValueError, RuntimeError) as exc:
         print(f"lftrack agent: {exc}", file=sys.stderr)
@@ -138,10 +142,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "collect")
     zopts = _zenoh_options(args)
-    opts = CollectOptions(run=args.run, telemetry=Path(args.telemetry), out=out, speed=args.speed,
-                          duration=args.duration, presence_timeout=args.presence_timeout,
-                          require_tracking=args.require_tracking)
     try:
+        opts = CollectOptions(run=_run_id(args, "collect"), telemetry=Path(args.telemetry), out=out, speed=args.speed,
+                              duration=args.duration, presence_timeout=args.presence_timeout,
+                              require_tracking=args.require_tracking, start_token=_start_token())
         metrics, ok = collect_to_dir(scenario, opts, zopts)
     except PermissionError as exc:
         print(f"lftrack collect: {exc} (in a compose stack: set LFTRACK_UID/LFTRACK_GID to the owner of "
@@ -154,6 +158,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         print(f"lftrack collect: {exc}; run directory: {out}", file=sys.stderr)
         return 1
     print(summary_table(metrics))
+    _warn_if_attacked(metrics)
     errors = metrics["tracking_per_follower"]
     print("tail |x_i - x0| per follower: " + ", ".join(f"{f} {'n/a' if e is None else f'{e:.3g}'}"
                                                          for f, e in errors.items()))
@@ -165,6 +170,36 @@ def cmd_collect(args: argparse.Namespace) -> int:
         print(f"lftrack collect: a follower did not track within {args.require_tracking:g}", file=sys.stderr)
         return 1
     return 0
+
+
+def _warn_if_attacked(metrics: dict[str, Any]) -> None:
+    sec = metrics.get("security") or {}
+    if sec.get("under_attack"):
+        print(f"lftrack: WARNING: this run was under attack: refused {sec['rejected'] or {}} (estimates), "
+              f"{sec['control_rejected'] or {}} (starts), {sec['overflowed']} samples dropped unread; see report.md",
+              file=sys.stderr)
+
+
+RUN_ENV = "LFTRACK_RUN"  # the run id of `lftrack agent` and `lftrack collect` when --run is not given
+
+
+def _run_id(args: argparse.Namespace, command: str) -> str:
+    """``--run``, else ``$LFTRACK_RUN``: there is no default, so that no two runs share an id by accident."""
+    from lftrack.transport.keys import validate_run_id
+
+    run = args.run or os.environ.get(RUN_ENV)
+    if not run:
+        raise ValueError(f"lftrack {command} needs the run id: --run RUN or {RUN_ENV}=RUN, the same for every agent "
+                         "of the run and its coordinator, and a fresh one per run (e.g. --run demo-$(date +%s))")
+    return validate_run_id(run)
+
+
+def _start_token() -> bytes | None:
+    """The run's start token from the environment (``LFTRACK_START_TOKEN``; empty or unset: none)."""
+    from lftrack.agents.runtime.process import START_TOKEN_ENV
+
+    token = os.environ.get(START_TOKEN_ENV, "")
+    return token.encode() if token else None
 
 
 def _bound(text: str) -> float | None:
@@ -219,17 +254,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
     p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
+    p.add_argument("--run", help="run id (default: a fresh one; reuse one only on purpose)")
+    p.add_argument("-c", "--config", help="zenoh configuration file for the launcher and every agent")
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="zenoh config entry for the launcher and every agent, VALUE in JSON5 (repeatable)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--id", required=True, help="agent id: leader, f1, f2, ...")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--run", help="run id shared by every agent of the run and its coordinator (default: "
+                   "$LFTRACK_RUN; required). Starts are checked against $LFTRACK_START_TOKEN when it is set")
     _add_zenoh_flags(p)
     p.add_argument("--out", default="telemetry", help="folder for this agent's telemetry file")
     p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
-    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second, with --t0")
-    p.add_argument("--duration", type=_positive, help="simulated seconds, with --t0")
+    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second: with --t0, the run's; "
+                   "else a start with another speed is refused")
+    p.add_argument("--duration", type=_positive, help="simulated seconds: with --t0, the run's; else a start with "
+                   "another duration is refused")
     p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
     p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
     p.set_defaults(handler=cmd_agent)
@@ -246,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", default="compose", help="run id of the stack")
+    p.add_argument("--run", help="run id of the stack (default: ${LFTRACK_RUN:-compose} in the file)")
     p.add_argument("--speed", type=_positive, help="default simulated seconds per wall second (LFTRACK_SPEED)")
     p.add_argument("--image", default="lftrack:latest", help="default image of the services (LFTRACK_IMAGE)")
     p.add_argument("--out", help="write the file here instead of printing it")
@@ -254,7 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--run", help="run id shared by every agent of the run (default: $LFTRACK_RUN; required). "
+                   "Starts are signed with $LFTRACK_START_TOKEN when it is set")
     _add_zenoh_flags(p)
     p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
     p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")

@@ -11,6 +11,12 @@ clean exit (the end of the run, or its coordinator vanished because the agent wa
 can rejoin; the collector re-sends the start to agents that come back. Setting ``LFTRACK_ROUTER``
 (e.g. ``tcp/router:7447``, profile ``router``) switches agents and collector to ``--mode client``.
 
+The run id is ``${LFTRACK_RUN:-compose}`` unless ``--run`` fixes one: a name for the control plane (starts and
+liveliness), while the estimates of every start flow under ``<run>-<t0 in ms>``
+(:func:`lftrack.transport.keys.data_run_id`), so packets of an earlier run on the same id never match a later
+one. ``LFTRACK_START_TOKEN``, when set, is shared by collector and agents: the agents then take only starts
+signed with it.
+
 The YAML is written by hand (no YAML library needed) so the output is stable byte for byte: the
 checked-in ``docker-compose.yml`` is ``lftrack compose paper-first-order``.
 """
@@ -34,6 +40,7 @@ ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # the zenoh version of eclipse-zenoh in p
 PORT = 7447
 TELEMETRY = "/runs/telemetry"  # inside the volume mounted on /runs (owned by the image's user)
 
+RUN_ENV_DEFAULT = "${LFTRACK_RUN:-compose}"  # the stack's run id unless `lftrack compose --run` fixes one
 _PLAIN = re.compile(r"[A-Za-z/_.-][A-Za-z0-9_./-]*")
 _YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "~"}
 
@@ -104,13 +111,15 @@ def _block(script: str, indent: int) -> str:
     return "\n".join(" " * indent + line if line else line for line in script.rstrip("\n").split("\n"))
 
 
-def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed: float | None = None,
+def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, speed: float | None = None,
            image: str = DEFAULT_IMAGE, scenario_mount: str | None = None) -> str:
     """The compose file of ``scenario``; agents load it as ``scenario_ref`` (a shipped name, or a path
-    inside the containers that ``scenario_mount`` ("host:container:ro") provides)."""
+    inside the containers that ``scenario_mount`` ("host:container:ro") provides). Without ``run``, the run id is
+    ``${LFTRACK_RUN:-compose}``."""
     generator = " ".join(["lftrack compose", scenario_mount.split(":")[0] if scenario_mount else scenario_ref,
-                          *(["--run", run] if run != "compose" else []), *(["--speed", _fmt(speed)] if speed else []),
+                          *(["--run", run] if run is not None else []), *(["--speed", _fmt(speed)] if speed else []),
                           *(["--image", image] if image != DEFAULT_IMAGE else [])])
+    run = RUN_ENV_DEFAULT if run is None else run
     speed = speed or scenario.runtime.speed
     agents = scenario.agent_ids
     dials = mesh(scenario, {a: f"tcp/{a}:{PORT}" for a in agents})
@@ -133,6 +142,11 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "#   LFTRACK_RUN_DIR           host folder for the run directory (default ./runs/compose)",
         "#   LFTRACK_UID, LFTRACK_GID  owner of that folder, the collector runs as it (default 1000:1000)",
         "#   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447 with --profile router",
+        *(["#   LFTRACK_RUN               run id of the stack (default compose); the estimates of each start flow",
+           "#                             under <run>-<t0 in ms>, so packets of an earlier run never match"]
+          if run == RUN_ENV_DEFAULT else []),
+        "#   LFTRACK_START_TOKEN       a secret for collector and agents: agents take only starts signed with it",
+        "#                             (default none: any peer on the stack's network can start the agents)",
         "#   ZENOH_ROUTER_IMAGE        image of the router (default the official one, pulled from Docker Hub)",
         "",
         "x-agent: &agent",
@@ -150,6 +164,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "    - lftrack-agent",
         "  environment:",
         f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        f"    LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         "  volumes:",
         *[f"    - {_q(m)}" for m in mounts],
         "  healthcheck:",
@@ -196,6 +211,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "    command: " + _flow(cmd, 13),
         "    environment:",
         f"      LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        f"      LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         "    volumes:",
         *[f"      - {_q(m)}" for m in ["telemetry:/runs:ro", *mounts[1:], "${LFTRACK_RUN_DIR:-./runs/compose}:/out"]],
         "    depends_on:",
@@ -216,7 +232,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
     return "\n".join(head + body) + "\n"
 
 
-def compose_file(name_or_path: str, *, run: str = "compose", speed: float | None = None,
+def compose_file(name_or_path: str, *, run: str | None = None, speed: float | None = None,
                  image: str = DEFAULT_IMAGE, out: Path | None = None) -> str:
     """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder)."""
     scenario = scenarios.load(name_or_path)

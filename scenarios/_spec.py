@@ -35,6 +35,9 @@ def scenario_spec(scenario: Scenario) -> dict[str, Any]:
     runtime: dict[str, Any] = {"rate_hz": rt.rate_hz, "rates": dict(rt.rates), "jitter": rt.jitter, "speed": rt.speed}
     if rt.max_age is not None:
         runtime["max_age"] = rt.max_age
+    runtime["max_future"] = rt.max_future
+    if rt.plausible is not None:
+        runtime["plausible"] = rt.plausible
     profiles = [profile_to_spec(pr) for pr in scenario.leader.profiles]
     spec: dict[str, Any] = {
         "name": scenario.name,

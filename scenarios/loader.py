@@ -43,13 +43,17 @@ class SimulationSettings:
 
 @dataclass(frozen=True)
 class RuntimeSettings:
-    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period)."""
+    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period); what they
+    accept: stamps at most ``max_future`` ahead of their clock, values within ``plausible`` (see
+    :mod:`lftrack.agents.runtime.guard`)."""
 
     rate_hz: float = 100.0
     rates: dict[str, float] = field(default_factory=dict)
     jitter: float = 0.0
     speed: float = 1.0
     max_age: float | None = None  # opt-in: ignore a neighbour's value older than this (simulated s)
+    max_future: float = 1.0  # simulated s a stamp may be ahead of the receiver's clock (plus the clock offsets)
+    plausible: float | None = None  # bound on |every exchanged value|; None ("auto"): derived from the scenario
 
     def rate_of(self, agent: str) -> float:
         return self.rates.get(agent, self.rate_hz)
@@ -244,7 +248,7 @@ def _simulation(t: Table) -> SimulationSettings:
 
 
 def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
-    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed", "max_age"})
+    t.refuse_unknown({"rate_hz", "rates", "jitter", "speed", "max_age", "max_future", "plausible"})
     rates_t = t.table("rates")
     rates_t.refuse_unknown({"leader", *ids})
     rates = {k: rates_t.number(k, positive=True) for k in rates_t.data}
@@ -252,5 +256,12 @@ def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
     if jitter >= 1:
         raise t.error("jitter", f"tick jitter is a fraction of the period in [0, 1), got {jitter}")
     max_age = t.number("max_age", positive=True) if t.has("max_age") else None
+    plausible: float | None = None
+    if t.raw("plausible", "auto") != "auto":
+        if isinstance(t.raw("plausible"), str):
+            raise t.error("plausible", f'expected a number > 0 (the largest |value| an agent accepts) or "auto", '
+                          f"got {t.raw('plausible')!r}")
+        plausible = t.number("plausible", positive=True)
     return RuntimeSettings(t.number("rate_hz", 100.0, positive=True), rates, jitter,
-                           t.number("speed", 1.0, positive=True), max_age)
+                           t.number("speed", 1.0, positive=True), max_age,
+                           t.number("max_future", 1.0, positive=True), plausible)
