@@ -105,6 +105,21 @@ def _figure_lines(out: Path) -> list[str]:
     return lines
 
 
+def _attack_warning(metrics: Mapping[str, Any]) -> list[str]:
+    """The warning at the top of a report of a run under attack (``metrics["security"]["under_attack"]``)."""
+    sec = metrics.get("security")
+    if not isinstance(sec, Mapping) or not sec.get("under_attack"):
+        return []
+    parts = [f"{sec.get('rejected_total', 0)} message(s) refused"]
+    reasons = {**sec.get("rejected", {}), **{f"start: {k}": v for k, v in sec.get("control_rejected", {}).items()}}
+    if reasons:
+        parts[0] += " (" + ", ".join(f"{k} {v}" for k, v in reasons.items()) + ")"
+    if sec.get("overflowed"):
+        parts.append(f"{sec['overflowed']} sample(s) dropped unread by agents that fell behind")
+    return [f"> **Warning: this run was under attack** (or shared its network with other agents): {'; '.join(parts)}. "
+            "See the Security section; the numbers below include the attack's effect.", ""]
+
+
 def write_report(
     out_dir: str | os.PathLike[str],
     metrics: Mapping[str, Any],
@@ -121,7 +136,7 @@ def write_report(
     out = Path(out_dir)
     followers = meta.get("followers") or metrics.get("followers") or []
     title = meta.get("scenario") or meta.get("algorithm") or "run"
-    lines = [f"# lftrack run report: {title}", ""]
+    lines = [f"# lftrack run report: {title}", "", *_attack_warning(metrics)]
     facts = {
         "algorithm": meta.get("algorithm"),
         "order": meta.get("order"),
