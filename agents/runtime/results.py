@@ -128,9 +128,10 @@ def security_summary(network: Mapping[str, Any]) -> dict[str, Any]:
     ``rejected``: estimate messages refused, by reason, over all agents; ``control_rejected``: start messages
     refused (``unauthorised`` and the decode reasons); ``overflowed``: samples dropped unread because an agent
     fell behind (a flood); ``by_link``: the links (``src->dst``, ``other->dst``) with refusals, by reason.
-    ``under_attack``: any of these is non-zero. A run of lftrack's own agents refuses nothing (every genuine
+    ``under_attack``: something was refused. A run of lftrack's own agents refuses nothing (every genuine
     message is well formed, addressed, in bounds, on time), so any refusal means forged traffic, or agents of
-    different runs or versions on one network: either way, not the run the numbers would suggest.
+    different runs or versions on one network: either way, not the run the numbers would suggest. ``overflowed``
+    alone is not evidence of an attack (a machine too loaded for its agents drops samples too).
     """
     rejected: dict[str, int] = {}
     control: dict[str, int] = {}
@@ -142,7 +143,7 @@ def security_summary(network: Mapping[str, Any]) -> dict[str, Any]:
         overflowed += a.get("overflowed", 0)
     by_link = {link: dict(c["rejected"]) for link, c in network["links"].items() if c.get("rejected")}
     total = sum(rejected.values()) + sum(control.values())
-    return {"under_attack": bool(total or overflowed), "rejected_total": total,
+    return {"under_attack": bool(total), "rejected_total": total,
             "rejected": dict(sorted(rejected.items())), "control_rejected": dict(sorted(control.items())),
             "overflowed": overflowed, "by_link": by_link}
 
@@ -242,10 +243,11 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, 
 def _security_section(sec: Mapping[str, Any]) -> str:
     if not sec["under_attack"]:
         return ("Nothing refused: every message the agents received was well formed, addressed to them, on time "
-                "and in bounds.")
+                "and in bounds." + (f" {sec['overflowed']} samples were dropped unread by agents that fell behind."
+                                    if sec["overflowed"] else ""))
     lines = [f"- estimate messages refused, by reason: {sec['rejected'] or 'none'}",
              f"- start messages refused, by reason: {sec['control_rejected'] or 'none'}",
-             f"- samples dropped unread (an agent fell behind a flood): {sec['overflowed']}"]
+             f"- samples dropped unread (an agent fell behind: a flood, or a loaded machine): {sec['overflowed']}"]
     lines += [f"- {link}: {reasons}" for link, reasons in sec["by_link"].items()]
     lines.append("Refused traffic is not in the links' sent/received/lost counts: those are the genuine messages.")
     return "\n".join(lines)
