@@ -1,4 +1,4 @@
-"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose``."""
+"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | certs``."""
 
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         from lftrack.agents.runtime.launch import run_to_dir
 
         metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed, run=args.run,
-                             config=args.config, cfg=args.cfg)
+                             config=args.config, cfg=args.cfg, secure=args.secure)
     print(summary_table(metrics))
     _warn_if_attacked(metrics)
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
@@ -77,13 +77,13 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
-    zopts = _zenoh_options(args)
     try:
+        zopts = _zenoh_options(args, args.id, _run_id(args, "agent"))
         opts = AgentOptions(run=_run_id(args, "agent"), agent_id=args.id, out=Path(args.out), t0=args.t0,
                             speed=args.speed, duration=args.duration, start_timeout=args.start_timeout, seed=args.seed,
                             start_token=_start_token())
         return asyncio.run(agent_main(scenario, opts, zopts))
-    except (ValueError, RuntimeError) as exc:
+    except (ValueError, RuntimeError) as exc:  # SecureError is a RuntimeError
         print(f"lftrack agent: {exc}", file=sys.stderr)
         return 2
 
@@ -141,8 +141,10 @@ def cmd_collect(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "collect")
-    zopts = _zenoh_options(args)
     try:
+        from lftrack.agents.secure import COORDINATOR
+
+        zopts = _zenoh_options(args, COORDINATOR, _run_id(args, "collect"))
         opts = CollectOptions(run=_run_id(args, "collect"), telemetry=Path(args.telemetry), out=out, speed=args.speed,
                               duration=args.duration, presence_timeout=args.presence_timeout,
                               require_tracking=args.require_tracking, start_token=_start_token())
@@ -228,11 +230,36 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
                    help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
 
 
-def _zenoh_options(args: argparse.Namespace) -> Any:
+def _zenoh_options(args: argparse.Namespace, ident: str | None = None, run: str | None = None) -> Any:
+    """The session flags; with ``--secure DIR``, TLS endpoints and the certificate and ACL of ``ident``."""
     from lftrack.transport.zenoh_link import ZenohOptions
 
-    return ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.config,
-                        cfg=args.cfg)
+    cfg, listen = list(args.cfg), list(args.listen)
+    if getattr(args, "secure", None):
+        from lftrack.agents.secure import SecureError, secure_cfg
+
+        plain = [e for e in [*args.connect, *args.listen] if not e.startswith("tls/")]
+        if plain:
+            raise SecureError(f"--secure talks TLS only: give tls/ endpoints, not {plain}")
+        cfg += secure_cfg(Path(args.secure), ident or "", run=run or "")
+        if not listen and args.mode == "peer":
+            listen = ["tls/127.0.0.1:0"]
+    return ZenohOptions(mode=args.mode, connect=args.connect, listen=listen, config_file=args.config, cfg=cfg)
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from lftrack import scenarios
+    from lftrack.agents.secure import SecureError, write_certs
+
+    scenario = scenarios.load(args.scenario)
+    try:
+        out = write_certs(scenario, Path(args.out), run=_run_id(args, "certs"), hosts=args.host, days=args.days)
+    except (SecureError, ValueError) as exc:
+        print(f"lftrack certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote a CA, keys and certificates for {', '.join([*scenario.agent_ids, 'coordinator'])} and the "
+          f"run's access control to {out}; give each machine ca.pem, acl.json5, run.json and its own <id>.pem/.key")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -258,6 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-c", "--config", help="zenoh configuration file for the launcher and every agent")
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                    help="zenoh config entry for the launcher and every agent, VALUE in JSON5 (repeatable)")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS with a fresh CA and per-agent certificates, and access control from the graph")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
@@ -274,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "another duration is refused")
     p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
     p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS (tls/ "
+                   "endpoints only) and the run's access control")
     p.set_defaults(handler=cmd_agent)
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
@@ -305,10 +336,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--presence-timeout", type=_positive, default=60.0,
                    help="seconds to wait for every agent's liveliness token")
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS (tls/ "
+                   "endpoints only) and the run's access control, as the coordinator")
     p.add_argument("--require-tracking", type=_bound, default=None, metavar="BOUND",
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
                         "(default none)")
     p.set_defaults(handler=cmd_collect)
+
+    p = sub.add_parser("certs", help="a per-run CA, per-agent certificates and access control for --secure runs")
+    p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
+    p.add_argument("--run", help="the run id the certificates are for (default: $LFTRACK_RUN; required)")
+    p.add_argument("--out", required=True, help="folder to write into")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="an extra DNS name or IP address every certificate is valid for (repeatable)")
+    p.add_argument("--days", type=int, default=30, help="validity of the certificates in days")
+    p.set_defaults(handler=cmd_certs)
     return parser
 
 

@@ -50,11 +50,12 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
 
 async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float, seed: int = 0, start_token: bytes | None = None,
-                 config: str | None = None, cfg: Sequence[str] = ()) -> asyncio.subprocess.Process:
+                 config: str | None = None, cfg: Sequence[str] = (),
+                 secure: Path | None = None) -> asyncio.subprocess.Process:
     log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
     args = python_command(agent_command(str(source), agent, run=run, out=out / "agents", listen=[listen],
                                         connect=connect, speed=speed, duration=duration, config=config, cfg=cfg,
-                                        extra=["--seed", str(seed)] if seed else ()))
+                                        secure=secure, extra=["--seed", str(seed)] if seed else ()))
     env = {k: v for k, v in os.environ.items() if k != START_TOKEN_ENV}
     if start_token is not None:
         env[START_TOKEN_ENV] = start_token.decode()
@@ -92,14 +93,25 @@ def new_start_token() -> bytes:
 
 
 async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float, seed: int = 0,
-                 presence_timeout: float = 60.0, config: str | None = None,
-                 cfg: Sequence[str] = ()) -> dict[str, Any]:
-    """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events)."""
+                 presence_timeout: float = 60.0, config: str | None = None, cfg: Sequence[str] = (),
+                 secure: bool = False) -> dict[str, Any]:
+    """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events).
+
+    ``secure``: a fresh CA and certificates in ``out/secure`` (:mod:`lftrack.agents.secure`), TLS endpoints, mutual
+    TLS and the run's access control on every session, the launcher's as the coordinator."""
     from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
     source = agent_scenario_file(scenario, out / "agents")  # the scenario as it is, also if built in Python
     endpoints = {a: free_tcp_endpoint() for a in scenario.agent_ids}
+    certs: Path | None = None
+    launcher_cfg = ["listen/endpoints:[]", *cfg]  # the launcher only dials
+    if secure:
+        from lftrack.agents.secure import COORDINATOR, secure_cfg, tls_endpoint, write_certs
+
+        certs = write_certs(scenario, out / "secure", run=run)
+        endpoints = {a: tls_endpoint(e) for a, e in endpoints.items()}
+        launcher_cfg += secure_cfg(certs, COORDINATOR, run=run)
     dials = mesh(scenario, endpoints)
     token = new_start_token()
     procs: dict[str, asyncio.subprocess.Process] = {}
@@ -107,10 +119,9 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
         for agent in scenario.agent_ids:
             procs[agent] = await _spawn(source, agent, run=run, listen=endpoints[agent], connect=dials[agent],
                                         out=out, speed=speed, duration=duration, seed=seed, start_token=token,
-                                        config=config, cfg=cfg)
+                                        config=config, cfg=cfg, secure=certs)
         loop = asyncio.get_running_loop()
-        options = ZenohOptions(connect=list(endpoints.values()), config_file=config,
-                               cfg=["listen/endpoints:[]", *cfg])  # the launcher only dials
+        options = ZenohOptions(connect=list(endpoints.values()), config_file=config, cfg=launcher_cfg)
         transport = ZenohTransport.open(options, loop)
         try:
             coordinator = Coordinator(transport, run, scenario.agent_ids, speed=speed, duration=duration,
@@ -123,19 +134,20 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
         finally:
             transport.close()
         return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
-                "data_run": keys.data_run_id(run, coordinator.t0), "signed": True}
+                "data_run": keys.data_run_id(run, coordinator.t0), "signed": True, "secure": secure}
     except BaseException:
         await _stop_all(procs, grace=0.0)
         raise
 
 
 def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, duration: float | None = None,
-               run: str | None = None, seed: int = 0, config: str | None = None,
-               cfg: Sequence[str] = ()) -> dict[str, Any]:
+               run: str | None = None, seed: int = 0, config: str | None = None, cfg: Sequence[str] = (),
+               secure: bool = False) -> dict[str, Any]:
     """``lftrack run``: launch, then write the run directory. Returns the metrics.
 
     ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs;
-    ``run`` is the run id (default a fresh one); ``config`` and ``cfg`` are zenoh settings for every session."""
+    ``run`` is the run id (default a fresh one); ``config`` and ``cfg`` are zenoh settings for every session;
+    ``secure`` runs it with mutual TLS and access control (:func:`launch`)."""
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = keys.validate_run_id(run) if run is not None else keys.new_run_id()
@@ -143,7 +155,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed,
-                                                config=config, cfg=cfg)))
+                                                config=config, cfg=cfg, secure=secure)))
         failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
         if failed:
             raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"
