@@ -116,8 +116,8 @@ def _attack_warning(metrics: Mapping[str, Any]) -> list[str]:
         parts[0] += " (" + ", ".join(f"{k} {v}" for k, v in reasons.items()) + ")"
     if sec.get("overflowed"):
         parts.append(f"{sec['overflowed']} sample(s) dropped unread by agents that fell behind")
-    return [f"> **Warning: this run was under attack** (or shared its network with other agents): {'; '.join(parts)}. "
-            "See the Security section; the numbers below include the attack's effect.", ""]
+    return [f"> **Warning: this run was under attack** (or shared its network with other agents, or went unstable): "
+            f"{'; '.join(parts)}. See the Security section; the numbers below include the effect.", ""]
 
 
 def write_report(

@@ -129,9 +129,10 @@ def security_summary(network: Mapping[str, Any]) -> dict[str, Any]:
     refused (``unauthorised`` and the decode reasons); ``overflowed``: samples dropped unread because an agent
     fell behind (a flood); ``by_link``: the links (``src->dst``, ``other->dst``) with refusals, by reason.
     ``under_attack``: something was refused. A run of lftrack's own agents refuses nothing (every genuine
-    message is well formed, addressed, in bounds, on time), so any refusal means forged traffic, or agents of
-    different runs or versions on one network: either way, not the run the numbers would suggest. ``overflowed``
-    alone is not evidence of an attack (a machine too loaded for its agents drops samples too).
+    message is well formed, addressed, in bounds, on time), so any refusal means forged traffic, agents of
+    different runs or versions on one network, or a run gone unstable (its estimates beyond the plausibility
+    bound: seen on a machine so overloaded that ticks came seconds late): in any case not the run the numbers
+    would suggest. ``overflowed`` alone is not evidence of an attack (an overloaded agent drops samples too).
     """
     rejected: dict[str, int] = {}
     control: dict[str, int] = {}

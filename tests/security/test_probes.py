@@ -48,6 +48,7 @@ from lftrack.transport.wire import Message, StartMessage, encode, encode_start
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(600)]
 
 ATTEMPTS = 3
+BROKEN = 5.0  # x virtual time: a run the machine broke (see probe)
 SC = scenarios.load(SCENARIO)
 GUARD = guard_for(SC, DURATION)
 FOLLOWERS = SC.graph.ids
@@ -127,25 +128,39 @@ def probe(out: Path, attack: Callable[[Attacker, str], Any], check: Callable[[Pa
     for attempt in range(ATTEMPTS):
         here = out / f"attempt{attempt}"
         metrics, result, _, window = attacked(here, attack, run=run)
-        check(here, metrics, result)
         got = tail(metrics)
         ratio = {f: round(got[f] / reference[f], 2) for f in FOLLOWERS}
         ratios.append(ratio)
         print(f"{name}, attempt {attempt}: tail errors x{ratio} of virtual time; late ticks outside the attack "
               f"{disturbed(here, window) or 'none'}")
+        try:
+            check(here, metrics, result)
+        except AssertionError:
+            # A machine so loaded that the run broke down (ticks seconds late, estimates out of the plausible
+            # range, so genuine ones refused, queues overflowing) is not evidence about the attack: try again.
+            if max(ratio.values()) > BROKEN and attempt < ATTEMPTS - 1:
+                print(f"{name}, attempt {attempt}: the run broke down (x{max(ratio.values())}); counts not judged")
+                continue
+            raise
         if max(ratio.values()) <= 2.0:
             return
     pytest.fail(f"{name}: every attempt tracked worse than 2x virtual time: {ratios}")
 
 
 def assert_only(metrics: dict[str, Any], link: str, expected: dict[str, int]) -> None:
-    """Every refusal of the run is ``expected`` on ``link`` (``src->dst``), and nothing else was refused."""
+    """Every refusal of the run is ``expected`` on ``link`` (``src->dst``), and nothing else was refused.
+
+    Exact, unless the receiver fell so far behind that its queue dropped samples unread (``overflowed``): then
+    up to that many fewer were refused (they were dropped before being read)."""
     sec = metrics["security"]
     assert sec["under_attack"] is True
-    assert sec["by_link"] == {link: expected}, sec
     dst = link.split("->")[1]
+    slack = metrics["network"]["agents"][dst]["overflowed"]
+    assert set(sec["by_link"]) == {link}, sec
+    got = sec["by_link"][link]
+    assert set(got) == set(expected) and all(expected[r] - slack <= got[r] <= expected[r] for r in expected), sec
     for agent, stats in metrics["network"]["agents"].items():
-        assert stats["rejected"] == (expected if agent == dst else {}), agent
+        assert stats["rejected"] == (got if agent == dst else {}), agent
 
 
 def assert_no_forged_value_used(out: Path, metrics: dict[str, Any], dst: str) -> None:
