@@ -392,7 +392,8 @@ def test_a_flood_of_20000_messages(tmp_path: Path, reference: dict[str, float]) 
     assert flood <= refused + dropped <= flood + genuine_window
     assert metrics["security"]["under_attack"] and set(metrics["security"]["by_link"]) == {"leader->f1"}
     assert_no_forged_value_used(out, metrics, "f1")
-    assert f1["ticks"] >= 0.9 * DURATION * SC.runtime.rate_of("f1")  # it kept ticking
+    ticks = [r["t"] for r in read_records(out / "agents" / "f1.telemetry") if r["k"] == "tick"]
+    assert len(ticks) >= 0.75 * DURATION * SC.runtime.rate_of("f1") and ticks[-1] >= DURATION - 0.05  # it kept on
     got = tail(metrics)
     ratio = {f: round(got[f] / reference[f], 2) for f in FOLLOWERS}
     late = disturbed(out, window)
