@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from collections.abc import Sequence
@@ -99,7 +100,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.virtual:
         from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
-        metrics = run_virtual_to_dir(scenario, out, seed=args.seed, duration=args.duration)
+        metrics = run_virtual_to_dir(scenario, out, seed=args.seed, duration=args.duration,
+                                     record_inputs=args.record)
     else:
         from lftrack.agents.runtime.launch import run_to_dir
 
@@ -111,6 +113,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     _print_health(metrics)
     print(f"run directory: {out}")
     return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from lftrack.agents.runtime.replay import ReplayError, format_replay, replay_run
+
+    try:
+        result = replay_run(Path(args.run_dir), agents=args.agents.split(",") if args.agents else None)
+    except (ReplayError, OSError) as exc:
+        print(f"lftrack replay: {exc}", file=sys.stderr)
+        return 2
+    print(format_replay(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_json(), indent=2) + "\n", encoding="utf-8")
+    return 0 if result.exact else 1
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -306,7 +322,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
     p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
+    p.add_argument("--record", action="store_true",
+                   help="with --virtual: record every input of each agent, for `lftrack replay` (real runs always do)")
     p.set_defaults(handler=cmd_run)
+
+    p = sub.add_parser("replay", help="re-execute a run's agents from their records; exit 1 unless it matches",
+                       description="Feed every input an agent recorded (messages with their arrival times, ticks, "
+                                   "restarts) to a fresh core in virtual time and compare each tick with the run's "
+                                   "record. A run equals its replay to the bit: a difference means a core that is "
+                                   "not deterministic, or records that are not this run's.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory of `lftrack run`, `collect` or `run --virtual "
+                   "--record`")
+    p.add_argument("--agents", help="comma list of agents to replay (default: every agent with telemetry)")
+    p.add_argument("--json", metavar="FILE", help="also write the result as JSON to FILE")
+    p.set_defaults(handler=cmd_replay)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")

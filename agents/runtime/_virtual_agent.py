@@ -75,13 +75,13 @@ class VirtualAgent:
     def __init__(self, core: AgentCore, *, run: str, rate: float, jitter: float, duration: float,
                  offset: float, rng: np.random.Generator, sched: VirtualScheduler, bus: MemoryBus,
                  model: FaultModel, injector: FaultInjector,
-                 report: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 report: Callable[[dict[str, Any]], None] | None = None, record_inputs: bool = False) -> None:
         self.id, self.core, self.run, self.rate = core.id, core, run, rate
         self.jitter, self.duration, self.offset, self.rng = jitter, duration, offset, rng
         self.sched, self.bus, self.model, self.injector = sched, bus, model, injector
         self.report = report or (lambda event: None)  # run-wide fault events (crash, restart)
         self.records: list[dict[str, Any]] = []
-        self.shell = AgentShell(core, run=run, record=self.records.append)
+        self.shell = AgentShell(core, run=run, record=self.records.append, record_inputs=record_inputs)
         self.k, self.up = 0, False
         self._epoch = 0  # bumped on every stop, so a tick scheduled before a crash never fires after it
         self.transport: FaultyTransport | None = None
@@ -98,7 +98,7 @@ class VirtualAgent:
     # -- life cycle ---------------------------------------------------------------------------------
 
     def start(self) -> None:
-        self.event("start", duration=self.duration, speed=None, virtual=True, offset=self.offset)
+        self.event("start", duration=self.duration, speed=None, virtual=True, offset=self.offset, run=self.run)
         self._connect()
         self._schedule(0)
 

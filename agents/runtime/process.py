@@ -143,7 +143,8 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                         seed=opts.seed * 1000 + index)
         core = cores_for(scenario, opts.run)[opts.agent_id]
         with TelemetryWriter(opts.out / f"{opts.agent_id}.telemetry") as telemetry:
-            telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, **start})
+            telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, "run": opts.run,
+                             **start})
             link: Any = transport
             if not faults.is_none:  # the scenario's [network] faults, on this agent's outgoing links
                 if faults.crashes_of(opts.agent_id):
@@ -153,7 +154,7 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                     transport, faults, loop, lambda: plan.sim_time(time.time()), fault_seed(opts.seed, faults),
                     events=lambda e: telemetry.write({"k": "event", "what": "fault", **e}), time_scale=1 / plan.speed)
             shell = AgentShell(core, run=opts.run, record=telemetry.write,
-                               reject_log=RejectLog(opts.agent_id, time.monotonic))
+                               reject_log=RejectLog(opts.agent_id, time.monotonic), record_inputs=True)
             await run_agent(shell, link, plan, telemetry=telemetry, clock=SystemClock(), stop=stop)
             if shell.diverged:
                 _log.error("%s: diverged (non-finite estimates); stopped at t = %g", opts.agent_id, shell.last_t)

@@ -2,10 +2,13 @@
 
 :class:`AgentShell` owns inbox handling (decode, envelope check, the core's field check), rejection counting
 (rate-limited logging), ticks (publish every message, count it, write the tick record), divergence (an event,
-then the agent stops) and the ``stats`` record. It never sleeps, reads a clock or opens a socket: a clock
-drives it — the asyncio loop of :mod:`~lftrack.agents.runtime.loop` in real time, the discrete-event
-scheduler of :mod:`~lftrack.agents.runtime._virtual_agent` in virtual time — passing in the time and a
-``publish`` function.
+then the agent stops) and the ``stats`` record. With ``record_inputs`` it also records every input of its core —
+each message handed to it (``rx``: arrival time and the payload as received) and each restart — so that
+:mod:`~lftrack.agents.runtime.replay` can re-execute the agent exactly.
+
+It never sleeps, reads a clock or opens a socket: a clock drives it — the asyncio loop of
+:mod:`~lftrack.agents.runtime.loop` in real time, the discrete-event scheduler of
+:mod:`~lftrack.agents.runtime._virtual_agent` in virtual time — passing in the time and a ``publish`` function.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 from lftrack.agents.runtime.agent import AgentCore, DivergedError
-from lftrack.agents.runtime.telemetry import tick_record
+from lftrack.agents.runtime.telemetry import rx_record, tick_record
 from lftrack.transport import keys
 from lftrack.transport.errors import WireError
 from lftrack.transport.wire import check_envelope, decode, encode
@@ -66,8 +69,8 @@ class AgentShell:
     """One agent of ``run`` around ``core``; ``record`` receives every telemetry record it makes."""
 
     def __init__(self, core: AgentCore, *, run: str, record: Record,
-                 reject_log: Callable[[WireError, str], None] | None = None) -> None:
-        self.core, self.run, self.record = core, run, record
+                 reject_log: Callable[[WireError, str], None] | None = None, record_inputs: bool = False) -> None:
+        self.core, self.run, self.record, self.record_inputs = core, run, record, record_inputs
         self.id = core.id
         self._keys = {dst: keys.data_key(run, core.id, dst) for dst in core.targets}
         self._reject_log = reject_log or (lambda exc, key: None)
@@ -87,6 +90,8 @@ class AgentShell:
         try:
             msg = decode(payload)
             check_envelope(msg, key=key, run=self.run, me=self.id, neighbours=self.core.senders)
+            if self.record_inputs:
+                self.record(rx_record(now, payload))
             kept = self.core.on_message(msg, now)
         except WireError as exc:
             self._rejected[exc.reason] += 1
@@ -121,6 +126,8 @@ class AgentShell:
         self.record({"k": "event", "t": t, "what": what, "agent": self.id, **extra})
 
     def restart(self, now: float, *, resume: bool, down_for: float = 0.0) -> None:
+        if self.record_inputs:
+            self.record({"k": "restart", "t": now, "resume": resume, "down_for": down_for})
         self.core.restart(now, resume=resume, down_for=down_for)
 
     def statistics(self) -> ShellStatistics:

@@ -4,7 +4,10 @@ A record is a map with ``"k"`` (kind) and ``"t"`` (the agent's simulated time):
 
 - ``{"k": "tick", "t": .., "late": wall s, "v": {name: [floats]}, "age": {sender: s}}`` every tick;
 - ``{"k": "event", "t": .., "what": str, ...}`` for anything worth a line in the run record;
-- ``{"k": "stats", "t": .., ...}`` counters at the end (and on a clean stop).
+- ``{"k": "stats", "t": .., ...}`` counters at the end (and on a clean stop);
+- the inputs of the agent's core, when it records them (real runs do; :mod:`~lftrack.agents.runtime.replay`):
+  ``{"k": "rx", "t": arrival, "p": payload bytes}`` for every message handed to the core, and
+  ``{"k": "restart", "t": .., "resume": bool, "down_for": s}``.
 
 A crash loses at most the unflushed tail; :func:`read_records` ignores a truncated last record.
 """
@@ -19,13 +22,17 @@ from typing import Any, BinaryIO
 import msgpack
 import numpy as np
 
-__all__ = ["TelemetryWriter", "merge", "read_records", "tick_record"]
+__all__ = ["TelemetryWriter", "merge", "read_records", "rx_record", "tick_record"]
 
 
 def tick_record(t: float, values: Mapping[str, np.ndarray], *, late: float = 0.0,
                 ages: Mapping[str, float] | None = None) -> dict[str, Any]:
     return {"k": "tick", "t": t, "late": late, "v": {k: np.asarray(v, dtype=float).tolist() for k, v in values.items()},
             "age": dict(ages or {})}
+
+
+def rx_record(t: float, payload: bytes) -> dict[str, Any]:
+    return {"k": "rx", "t": t, "p": bytes(payload)}
 
 
 class TelemetryWriter:

@@ -28,6 +28,7 @@ from lftrack.agents.progress import Progress
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
 from lftrack.agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
 from lftrack.agents.runtime.agent import cores_for
+from lftrack.agents.runtime.command import agent_scenario_file
 from lftrack.agents.runtime.results import analyse_run, write_distributed_run
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.scenarios import Scenario, network_spec
@@ -68,8 +69,12 @@ def _partition_events(agents: dict[str, VirtualAgent], part: Partition, what: st
 
 
 def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int = 0, duration: float | None = None,
-                     faults: FaultModel | None = None, progress: bool = True) -> VirtualRun:
-    """Run ``scenario`` in virtual time with ``faults`` (default: the scenario's ``[network]``)."""
+                     faults: FaultModel | None = None, progress: bool = True,
+                     record_inputs: bool = False) -> VirtualRun:
+    """Run ``scenario`` in virtual time with ``faults`` (default: the scenario's ``[network]``).
+
+    ``record_inputs``: the records also hold every input of each core (``rx``, ``restart``), for
+    :mod:`~lftrack.agents.runtime.replay`; real runs always record them, virtual ones on request (memory)."""
     model = fault_model_of(scenario, faults)
     duration = float(duration or scenario.duration)
     sched = VirtualScheduler()
@@ -81,7 +86,8 @@ def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int =
     agents = {
         a: VirtualAgent(core, run=run_id, rate=rt.rate_of(a), jitter=rt.jitter, duration=duration,
                         offset=model.clock_offset(a), rng=np.random.default_rng(np.random.SeedSequence([seed, 0, i])),
-                        sched=sched, bus=bus, model=model, injector=injector, report=events.append)
+                        sched=sched, bus=bus, model=model, injector=injector, report=events.append,
+                        record_inputs=record_inputs)
         for i, (a, core) in enumerate(cores_for(scenario, run_id).items())}
     for agent in agents.values():
         agent.start()
@@ -119,6 +125,7 @@ def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, An
     require_fresh_telemetry(out)
     with RunDir(out, "virtual") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
+        agent_scenario_file(scenario, out / "agents")  # what `lftrack replay` rebuilds the cores from
         started = time.perf_counter()  # reporting only: the run itself never reads a clock
         result = simulate_virtual(scenario, **kw)
         wall = time.perf_counter() - started
