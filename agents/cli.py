@@ -140,7 +140,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
     scenario = scenarios.load(args.scenario)
     zopts = _zenoh_options(args)
     opts = AgentOptions(run=args.run, agent_id=args.id, out=Path(args.out), t0=args.t0, speed=args.speed,
-                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed)
+                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed,
+                        linger=args.linger)
     try:
         return asyncio.run(agent_main(scenario, opts, zopts))
     except (ValueError, RuntimeError) as exc:
@@ -230,7 +231,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "collect")
     zopts = _zenoh_options(args)
-    opts = CollectOptions(run=args.run, telemetry=Path(args.telemetry), out=out, speed=args.speed,
+    opts = CollectOptions(run=args.run, telemetry=Path(args.telemetry) if args.telemetry else None, out=out,
+                          speed=args.speed,
                           duration=args.duration, presence_timeout=args.presence_timeout,
                           require_tracking=args.require_tracking)
     try:
@@ -348,6 +350,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds, with --t0")
     p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
     p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
+    p.add_argument("--linger", type=float, default=0.0, metavar="SECONDS",
+                   help="after the end, keep serving the telemetry file to the collector for up to SECONDS "
+                        "(it releases the agent once it has everything; default 0: exit at once)")
     p.set_defaults(handler=cmd_agent)
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
@@ -378,7 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
     _add_zenoh_flags(p)
-    p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
+    p.add_argument("--telemetry", metavar="FOLDER",
+                   help="read the agents' telemetry files from this shared folder (default: receive them over zenoh, "
+                        "no shared disk needed)")
     p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")
     p.add_argument("--speed", type=_positive, help="simulated seconds per wall second (default: the scenario's)")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")

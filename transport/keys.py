@@ -7,6 +7,9 @@ Layout (``<run>`` a run id, ``<src>``/``<dst>``/``<agent>`` agent ids)::
     lftrack/<run>/alive/<agent>         liveliness token of an agent
     lftrack/<run>/control/start         the coordinator's start message (wire.StartMessage)
     lftrack/<run>/control/coordinator   liveliness token of the coordinator
+    lftrack/<run>/control/telemetry/<agent>   byte ranges of the agent's telemetry file (telemetry over Zenoh)
+    lftrack/<run>/control/files/<agent>       the agent's queryable over that file (missing ranges, afterwards)
+    lftrack/<run>/control/release       the collector has every agent's telemetry: lingering agents exit
 
 Agent ids are ``"leader"`` and ``"f1"``, ``"f2"``, ... (no leading zeros); ``"alive"`` and
 ``"control"`` are reserved (neither is an agent id, so control keys are never data keys and
@@ -32,11 +35,15 @@ __all__ = [
     "control_key",
     "coordinator_key",
     "data_key",
+    "files_key",
     "follower_id",
     "inbox_key",
     "key_matches",
     "parse_alive_key",
     "parse_data_key",
+    "release_key",
+    "telemetry_key",
+    "telemetry_pattern",
     "validate_agent_id",
     "validate_key_expr",
     "validate_run_id",
@@ -106,6 +113,26 @@ def control_key(run: str) -> str:
 def coordinator_key(run: str) -> str:
     """Liveliness token key of the run's coordinator: ``lftrack/<run>/control/coordinator``."""
     return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/coordinator"
+
+
+def telemetry_key(run: str, agent: str) -> str:
+    """Key of ``agent``'s telemetry chunks: ``lftrack/<run>/control/telemetry/<agent>`` (5 chunks: never an inbox)."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/telemetry/{validate_agent_id(agent)}"
+
+
+def telemetry_pattern(run: str) -> str:
+    """Every agent's telemetry chunks: ``lftrack/<run>/control/telemetry/*``."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/telemetry/*"
+
+
+def files_key(run: str, agent: str) -> str:
+    """Key of ``agent``'s telemetry file queryable: ``lftrack/<run>/control/files/<agent>``."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/files/{validate_agent_id(agent)}"
+
+
+def release_key(run: str) -> str:
+    """Key of the collector's release: ``lftrack/<run>/control/release``."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/release"
 
 
 def _split(key: str, what: str) -> list[str]:

@@ -35,7 +35,7 @@ import os
 import socket
 import threading
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from contextlib import suppress
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -84,6 +84,12 @@ _RELIABLE_QOS: dict[str, Any] = {
     "priority": zenoh.Priority.DATA_LOW,
     "express": False,
 }
+_BULK_QOS: dict[str, Any] = {  # telemetry chunks: never block an agent's loop; a dropped chunk is fetched later
+    "congestion_control": zenoh.CongestionControl.DROP,
+    "priority": zenoh.Priority.BACKGROUND,
+    "express": False,
+}
+MAX_REPLIES = 64  # replies kept per query (a query fans out to every matching queryable)
 
 
 @dataclass(slots=True)
@@ -148,18 +154,19 @@ class _Resources:
         self.session = session
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.reliable: dict[str, zenoh.Publisher] = {}
-        self.subscribers: list[zenoh.Subscriber[Any]] = []
+        self.bulk: dict[str, zenoh.Publisher] = {}
+        self.subscribers: list[Any] = []  # subscribers and queryables
         self.tokens: dict[str, zenoh.LivelinessToken] = {}
 
     def release(self) -> None:
         entities: list[Any] = [*self.subscribers, *self.tokens.values()]
-        entities += [*self.publishers.values(), *self.reliable.values()]
+        entities += [*self.publishers.values(), *self.reliable.values(), *self.bulk.values()]
         for entity in entities:
             try:
                 entity.undeclare()
             except zenoh.ZError as exc:  # already gone with a broken session: nothing to free
                 _log.debug("undeclare failed during close: %s", exc)
-        for container in (self.subscribers, self.tokens, self.publishers, self.reliable):
+        for container in (self.subscribers, self.tokens, self.publishers, self.reliable, self.bulk):
             container.clear()
         try:
             self.session.close()
@@ -234,6 +241,49 @@ class ZenohTransport:
     def reliable_publish(self, key: str, payload: bytes) -> None:
         """Send data that must not be dropped (BLOCK under congestion, priority DATA_LOW)."""
         self._put(self._res.reliable, key, payload, _RELIABLE_QOS)
+
+    def bulk_publish(self, key: str, payload: bytes) -> None:
+        """Send bulk data that may be dropped under congestion (priority BACKGROUND): telemetry chunks."""
+        self._put(self._res.bulk, key, payload, _BULK_QOS)
+
+    def serve(self, key: str, answer: Callable[[str], bytes | None]) -> None:
+        """Answer queries on ``key`` with ``answer(parameters)`` (``None``: no reply).
+
+        ``answer`` runs on a zenoh thread: it must not touch the loop's objects (reading a file is fine)."""
+        self._check_open("serve")
+        validate_key_expr(key, wildcards=False)
+
+        def on_query(query: zenoh.Query) -> None:  # zenoh thread
+            try:
+                reply = answer(str(query.parameters))
+            except Exception:  # a bad query must not kill zenoh's thread
+                _log.exception("queryable %s failed", key)
+                return
+            if reply is not None:
+                with suppress(zenoh.ZError):
+                    query.reply(key, reply)
+
+        self._declare(lambda: self._res.session.declare_queryable(key, on_query), key)
+
+    async def fetch(self, key_expr: str, parameters: str = "", timeout: float = 5.0) -> list[bytes]:
+        """Query ``key_expr`` with ``parameters``; the payloads of the successful replies (at most
+        :data:`MAX_REPLIES`), after at most ``timeout`` s."""
+        self._check_open("query")
+        validate_key_expr(key_expr)
+        session = self._res.session
+
+        def query() -> list[bytes]:
+            replies = session.get(f"{key_expr}?{parameters}" if parameters else key_expr, timeout=timeout)
+            out = []
+            for reply in replies:
+                if reply.ok is not None and len(out) < MAX_REPLIES:
+                    out.append(reply.ok.payload.to_bytes())
+            return out
+
+        try:
+            return await self._loop.run_in_executor(None, query)
+        except zenoh.ZError as exc:
+            raise BrokenTransportError(f"query on {key_expr!r} failed: {exc}") from None
 
     def subscribe(self, key_expr: str, handler: Handler) -> None:
         """Call ``handler(key, payload)`` on the loop for every sample matching ``key_expr``."""

@@ -1,9 +1,12 @@
 """``lftrack collect``: coordinate a run whose agents were started by someone else, then write the run directory.
 
 For compose stacks and several machines: the agents (``lftrack agent``, started by Docker, systemd or
-by hand) write telemetry into a folder the collector can read (a shared volume). The collector waits
-for every liveliness token, hands out ``t0``, follows the run and merges the telemetry exactly as
-``lftrack run`` does (:func:`lftrack.agents.runtime.results.write_distributed_run`).
+by hand) each write their telemetry file where they run, and stream it over Zenoh as they go
+(:mod:`~lftrack.agents.runtime.telemetry_stream`). The collector waits for every liveliness token, hands out
+``t0``, follows the run, rebuilds every agent's file byte for byte from the stream — fetching whatever it
+missed from the agent's queryable afterwards, then releasing the agents that linger for it — and merges the
+telemetry exactly as ``lftrack run`` does (:func:`lftrack.agents.runtime.results.write_distributed_run`). No
+shared disk is needed; with ``--telemetry FOLDER`` it reads the files from a shared folder instead.
 
 Agents may disappear and come back during the run (a crash and a restart, a partition longer than the
 Zenoh lease). Every token change is recorded with its simulated time; an agent whose token reappears
@@ -22,6 +25,7 @@ import logging
 import math
 import shutil
 import time
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +38,9 @@ from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
 from lftrack.agents.runtime.launch import interruptible
 from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.agents.runtime.telemetry_stream import StreamAssembler, fill_holes
 from lftrack.scenarios import Scenario
+from lftrack.transport import keys
 from lftrack.transport.keys import control_key
 from lftrack.transport.wire import StartMessage, encode_start
 
@@ -51,7 +57,7 @@ SETTLE_S = 15.0  # wall seconds to wait after the end for every agent to stop (a
 @dataclass(frozen=True)
 class CollectOptions:
     run: str
-    telemetry: Path  # the folder the agents write <id>.telemetry into
+    telemetry: Path | None  # a shared folder the agents write <id>.telemetry into; None: over Zenoh
     out: Path  # the run directory
     speed: float | None = None  # default: the scenario's
     duration: float | None = None  # default: the scenario's
@@ -205,11 +211,53 @@ def tracks_within(errors: Mapping[str, float | None], bound: float | None) -> bo
     return bound is None or all(e is not None and e < bound for e in errors.values())
 
 
+class TelemetryStreams:
+    """Every agent's telemetry file rebuilt in ``folder`` from its chunks (one assembler per agent)."""
+
+    def __init__(self, transport: Any, run: str, agents: list[str], folder: Path) -> None:
+        self.transport, self.run = transport, run
+        self.assemblers = {a: StreamAssembler(folder / f"{a}.telemetry") for a in agents}
+        self.refused: Counter[str] = Counter()
+        transport.subscribe(keys.telemetry_pattern(run), self._on_chunk)
+
+    def _on_chunk(self, key: str, payload: bytes) -> None:
+        assembler = self.assemblers.get(key.rsplit("/", 1)[-1])
+        if assembler is None:
+            self.refused["unknown_agent"] += 1
+            return
+        assembler.on_payload(payload)
+
+    async def wait_ended(self, timeout: float) -> list[str]:
+        """Until every agent sent its end chunk; returns those that did not."""
+        deadline = time.monotonic() + timeout
+        while (left := [a for a, s in self.assemblers.items() if not s.stats.ended]) and time.monotonic() < deadline:
+            await asyncio.sleep(0.1)
+        return left
+
+    async def complete(self) -> None:
+        """Fetch what is missing from each agent's queryable, then release the agents."""
+        for agent, assembler in self.assemblers.items():
+            await fill_holes(assembler, self.transport.fetch, keys.files_key(self.run, agent))
+            if assembler.stats.missing_bytes or not assembler.stats.ended:
+                _log.warning("%s: telemetry incomplete over zenoh: %d byte(s) missing%s", agent,
+                             assembler.stats.missing_bytes, "" if assembler.stats.ended else ", no end seen")
+        for _ in range(3):
+            self.transport.reliable_publish(keys.release_key(self.run), b"released")
+            await asyncio.sleep(0.05)
+
+    def close(self) -> dict[str, Any]:
+        for assembler in self.assemblers.values():
+            assembler.close()
+        return {"agents": {a: s.stats.as_dict() for a, s in self.assemblers.items()}, "refused": dict(self.refused)}
+
+
 async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: Any, *, speed: float,
-                      duration: float) -> dict[str, Any]:
+                      duration: float, out: Path) -> dict[str, Any]:
     from lftrack.transport.zenoh_link import ZenohTransport
 
     transport = ZenohTransport.open(zenoh_options, asyncio.get_running_loop())
+    streams = None if opts.telemetry is not None else TelemetryStreams(transport, opts.run, scenario.agent_ids,
+                                                                       out / "agents")
     try:
         coordinator = RejoiningCoordinator(transport, opts.run, scenario.agent_ids, speed=speed, duration=duration)
         started = time.monotonic()
@@ -217,14 +265,22 @@ async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: A
         presence_s = time.monotonic() - started
         _log.info("all %d agents present after %.1f s; starting run %s", len(scenario.agent_ids), presence_s, opts.run)
         await coordinator.start_follow_rejoin()
-        still = await coordinator.wait_stopped(SETTLE_S)
+        if streams is None:
+            still = await coordinator.wait_stopped(SETTLE_S)
+        else:
+            still = await streams.wait_ended(SETTLE_S)
+            await streams.complete()
         if still:
             _log.warning("agents %s did not stop within %g s after the end; reading their telemetry anyway",
                          still, SETTLE_S)
     finally:
+        stream_stats = streams.close() if streams is not None else None
         transport.close()
-    return {"presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
+    seen = {"presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
             "start_resent": coordinator.resent, "not_stopped": still}
+    if stream_stats is not None:
+        seen["telemetry_stream"] = stream_stats
+    return seen
 
 
 def _load_telemetry(folder: Path, agents: list[str], t0: float) -> tuple[dict[str, list[dict[str, Any]]],
@@ -247,15 +303,17 @@ def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any)
     out = Path(opts.out)
     with RunDir(out, "collect") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
-        seen = asyncio.run(interruptible(_coordinate(scenario, opts, zenoh_options, speed=speed, duration=duration)))
-        records, segments = _load_telemetry(Path(opts.telemetry), scenario.agent_ids, seen["t0"])
+        seen = asyncio.run(interruptible(_coordinate(scenario, opts, zenoh_options, speed=speed, duration=duration,
+                                                     out=out)))
+        folder = Path(opts.telemetry) if opts.telemetry is not None else out / "agents"
+        records, segments = _load_telemetry(folder, scenario.agent_ids, seen["t0"])
         missing = sorted(set(scenario.agent_ids) - set(records))
         if missing:
-            raise RuntimeError(f"no telemetry of this run (t0 = {seen['t0']}) from {missing} in {opts.telemetry}")
-        if Path(opts.telemetry).resolve() != (out / "agents").resolve():
+            raise RuntimeError(f"no telemetry of this run (t0 = {seen['t0']}) from {missing} in {folder}")
+        if folder.resolve() != (out / "agents").resolve():
             (out / "agents").mkdir(exist_ok=True)
             for agent in scenario.agent_ids:
-                shutil.copyfile(Path(opts.telemetry) / f"{agent}.telemetry", out / "agents" / f"{agent}.telemetry")
+                shutil.copyfile(folder / f"{agent}.telemetry", out / "agents" / f"{agent}.telemetry")
         launcher = {**seen, "speed": speed, "run": opts.run, "outages": _outages(seen["events"], duration),
                     "segments": segments, "message_gaps": _message_gaps(records)}
         metrics = write_distributed_run(rundir, scenario, records, kind="collect", duration=duration, speed=speed,

@@ -18,6 +18,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.loop import SystemClock, TickPlan, run_agent
 from lftrack.agents.runtime.shell import AgentShell, RejectLog
 from lftrack.agents.runtime.telemetry import TelemetryWriter
+from lftrack.agents.runtime.telemetry_stream import ChunkPublisher, file_server
 from lftrack.scenarios import Scenario
 from lftrack.transport import keys
 from lftrack.transport.errors import WireError
@@ -87,6 +89,19 @@ class AgentOptions:
     duration: float | None = None
     start_timeout: float = 120.0
     seed: int = 0
+    linger: float = 0.0  # wall s to keep serving the telemetry file after the end, unless the collector releases
+
+
+async def _linger(transport: Any, opts: AgentOptions, stop: asyncio.Event) -> None:
+    """After the end: keep the session (and the telemetry queryable) up until the collector's release."""
+    released = asyncio.Event()
+    transport.subscribe(keys.release_key(opts.run), lambda key, payload: released.set())
+    _log.info("%s: run over; serving telemetry for up to %g s (until the collector releases it)", opts.agent_id,
+              opts.linger)
+    waiters = {asyncio.ensure_future(released.wait()), asyncio.ensure_future(stop.wait())}
+    _, pending = await asyncio.wait(waiters, timeout=opts.linger, return_when=asyncio.FIRST_COMPLETED)
+    for task in pending:
+        task.cancel()
 
 
 async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any) -> int:
@@ -142,7 +157,10 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                         speed=start["speed"], jitter=rt.jitter, offset=faults.clock_offset(opts.agent_id),
                         seed=opts.seed * 1000 + index)
         core = cores_for(scenario, opts.run)[opts.agent_id]
-        with TelemetryWriter(opts.out / f"{opts.agent_id}.telemetry") as telemetry:
+        path = opts.out / f"{opts.agent_id}.telemetry"
+        chunks = ChunkPublisher(partial(transport.bulk_publish, keys.telemetry_key(opts.run, opts.agent_id)))
+        transport.serve(keys.files_key(opts.run, opts.agent_id), file_server(path))
+        with TelemetryWriter(path, on_flush=chunks) as telemetry:
             telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, "run": opts.run,
                              **start})
             link: Any = transport
@@ -156,13 +174,17 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             shell = AgentShell(core, run=opts.run, record=telemetry.write,
                                reject_log=RejectLog(opts.agent_id, time.monotonic), record_inputs=True)
             await run_agent(shell, link, plan, telemetry=telemetry, clock=SystemClock(), stop=stop)
+            code = 0
             if shell.diverged:
                 _log.error("%s: diverged (non-finite estimates); stopped at t = %g", opts.agent_id, shell.last_t)
-                return EXIT_DIVERGED
-            if stop.is_set():
+                code = EXIT_DIVERGED
+            elif stop.is_set():
                 telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early"})
-                return EXIT_STOPPED_EARLY
-        return 0
+                code = EXIT_STOPPED_EARLY
+        chunks.end(telemetry.offset)
+        if opts.linger > 0 and not stop.is_set():
+            await _linger(transport, opts, stop)
+        return code
     finally:
         if on_start.rejected:
             _log.warning("%s: ignored %d invalid start message(s) in all, by reason: %s", opts.agent_id,

@@ -36,9 +36,15 @@ def rx_record(t: float, payload: bytes) -> dict[str, Any]:
 
 
 class TelemetryWriter:
-    """Append records to ``path``; flushes when ``flush_every`` wall seconds have passed, and on close."""
+    """Append records to ``path``; flushes when ``flush_every`` wall seconds have passed, and on close.
 
-    def __init__(self, path: Path, *, flush_every: float = 0.5, wall: Callable[[], float] = time.monotonic) -> None:
+    ``on_flush(offset, data, fresh)`` (optional) receives every flushed byte range of the file — ``fresh`` on the
+    first one of this writer: nothing at or after ``offset`` is valid but what follows (a restarted agent's
+    writer starts where its crashed run's last complete record ended) — as telemetry over Zenoh sends it.
+    """
+
+    def __init__(self, path: Path, *, flush_every: float = 0.5, wall: Callable[[], float] = time.monotonic,
+                 on_flush: Callable[[int, bytes, bool], None] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         _drop_partial_tail(self.path)  # a restarted agent appends after its crashed run's last full record
@@ -47,11 +53,18 @@ class TelemetryWriter:
         self._wall, self._every = wall, flush_every
         self._last_flush = wall()
         self.records = 0
+        self._on_flush = on_flush
+        self.offset = self._file.tell()  # file offset of the first byte not yet handed to on_flush
+        self._pending = bytearray()
+        self._fresh = True
 
     def write(self, record: Mapping[str, Any]) -> None:
         if self._file is None:
             raise ValueError(f"telemetry {self.path} is closed")
-        self._file.write(self._pack(record))
+        data = self._pack(record)
+        self._file.write(data)
+        if self._on_flush is not None:
+            self._pending += data
         self.records += 1
         now = self._wall()
         if now - self._last_flush >= self._every:
@@ -61,10 +74,16 @@ class TelemetryWriter:
     def flush(self) -> None:
         if self._file is not None:
             self._file.flush()
+            if self._on_flush is not None and (self._pending or self._fresh):
+                data = bytes(self._pending)
+                self._pending.clear()
+                self._on_flush(self.offset, data, self._fresh)
+                self.offset += len(data)
+                self._fresh = False
 
     def close(self) -> None:
         if self._file is not None:
-            self._file.flush()
+            self.flush()
             self._file.close()
             self._file = None
 

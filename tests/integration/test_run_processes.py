@@ -1,5 +1,9 @@
 """``lftrack run``: the paper's scenarios as separate processes over real Zenoh on loopback.
 
+A real run is checked by what holds at any CPU load (:mod:`lftrack.agents.testing.soundness`: it completes, it
+equals its own replay, every tick slot is ticked or counted missed, messages flow); how well the same agents
+track is checked in virtual time, where it is deterministic. Why real runs track less well than the ideal graph:
+
 Tolerances. The distributed run is compared with the ideal graph integrated by Euler at the agents'
 tick (5 ms at the scenarios' 200 Hz). An agent can only use what its neighbours sent at their last
 tick, so every exchanged estimate is up to one tick (plus delivery and scheduling jitter) older than
@@ -9,8 +13,8 @@ A deterministic lock-step run of the agent cores with one-tick delays and no net
 60 s) shows the same: max tracking error over the last 20 s 0.21 in first order (ideal graph at the
 same tick: 0.095) and 0.79 in second order (ideal: 0.38); the second-order cascade of observers
 amplifies the delay most. Measured here over Zenoh at speed 2: tracking error over the last 5 s below
-0.3 (first order) and 0.63 (second order, from initial offsets of 3). The bounds below follow from
-those numbers with margin for a loaded machine.
+0.3 (first order) and 0.63 (second order, from initial offsets of 3) on a quiet machine; on a loaded one
+anything, which is why those bounds now apply in virtual time only.
 """
 
 from __future__ import annotations
@@ -29,39 +33,41 @@ import pytest
 from lftrack import scenarios
 from lftrack.agents.analysis.timeseries_io import load_npz
 from lftrack.agents.runtime.launch import run_to_dir
+from lftrack.agents.runtime.virtual import run_virtual_to_dir
+from lftrack.agents.testing.soundness import assert_sound
 
 pytestmark = [pytest.mark.integration]
 
 SPEED = 2.0  # 60 simulated seconds in 30 wall seconds; 200 Hz simulated = 400 Hz wall per agent
 
 
-@pytest.mark.parametrize(("name", "final_bound", "dev_rms"), [
-    ("paper-first-order", 0.3, 0.35),
-    ("paper-second-order", 1.0, 1.5),
-])
-def test_paper_scenario_over_zenoh_tracks_and_stays_close_to_ideal(tmp_path: Path, name: str, final_bound: float,
-                                                                  dev_rms: float) -> None:
+@pytest.mark.parametrize("name", ["paper-first-order", "paper-second-order"])
+def test_paper_scenario_over_zenoh_is_sound_at_any_load(tmp_path: Path, name: str) -> None:
     scenario = scenarios.load(name)
     out = tmp_path / "run"
     metrics = run_to_dir(scenario, out, speed=SPEED)
-    assert json.loads((out / "status.json").read_text())["state"] == "complete"
-    ts, _ = load_npz(out / "timeseries.npz")
-    gap = np.abs(ts["x"] - ts["x0"][:, None, :])
-    heard = np.isfinite(gap).any(axis=(1, 2))  # grid rows before any agent's first tick hold no value at all
-    err, t = np.nanmax(gap[heard], axis=(1, 2)), ts["t"][heard]
-    final = err[t >= t[-1] - 5.0].max()
-    assert final < final_bound, f"tracking error over the last 5 s: {final:.3f}"  # every follower tracks
-    assert final < 0.35 * err[t <= 1.0].max()  # and it came down from the initial offsets
-    dev = metrics["deviation_from_ideal"]["x"]
-    assert dev["rms"] < dev_rms, dev
-    net = metrics["network"]
-    for agent, stats in net["agents"].items():
-        assert stats["ticks"] > 0.9 * scenario.duration * scenario.runtime.rate_of(agent), agent
+    assert_sound(out, min_delivery=0.95)  # complete, equal to its replay, every tick slot accounted, messages flow
+    for agent, stats in metrics["network"]["agents"].items():
         assert stats["rejected"] == {}, agent
-    for link, counts in net["links"].items():
-        assert counts["received"] >= 0.95 * counts["sent"], link
+    ts, _ = load_npz(out / "timeseries.npz")
+    assert not np.isinf(ts["x"]).any()  # NaN where a tick was late (no value on the grid), never infinite
+    assert "deviation_from_ideal" in metrics and metrics["tracking"]["tail_max"] is not None
     for png in ("figure3.png" if scenario.algorithm.order == 1 else "figure4.png", "errors.png"):
         assert (out / png).stat().st_size > 10_000
+
+
+# Tracking of the same agents, in virtual time (deterministic): tail max |x_i - x0| measured 0.213 (first order;
+# ideal graph at the same tick 0.095) and 0.788 (second order; ideal 0.384), RMS deviation from that ideal run
+# 0.066 and 0.272, from initial offsets of 3.
+@pytest.mark.parametrize(("name", "final_bound", "dev_rms"), [
+    ("paper-first-order", 0.3, 0.1),
+    ("paper-second-order", 1.0, 0.4),
+])
+def test_paper_scenario_agents_track_in_virtual_time(tmp_path: Path, name: str, final_bound: float,
+                                                     dev_rms: float) -> None:
+    metrics = run_virtual_to_dir(scenarios.load(name), tmp_path / "virtual", progress=False)
+    assert metrics["tracking"]["tail_max"] < final_bound, metrics["tracking"]
+    assert metrics["deviation_from_ideal"]["x"]["rms"] < dev_rms
 
 
 def _agent_pids(marker: str) -> list[int]:

@@ -1,0 +1,121 @@
+"""Telemetry over Zenoh, the pure parts: an agent's file rebuilt byte for byte from chunks that were lost,
+duplicated, reordered or never seen (a late collector), with the rest fetched from the file's server; a
+restarted writer's rewrite; untrusted chunks refused and counted."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import msgpack
+import pytest
+
+from lftrack.agents.runtime.telemetry import TelemetryWriter, read_records
+from lftrack.agents.runtime.telemetry_stream import (
+    MAX_REPLY_BYTES,
+    Chunk,
+    ChunkPublisher,
+    StreamAssembler,
+    decode_chunk,
+    encode_chunk,
+    file_server,
+    fill_holes,
+)
+
+
+def _write(path: Path, records: int, sent: list[bytes], *, seed: int = 0, chunk_bytes: int = 700) -> None:
+    """``records`` tick-like records through a writer that streams every flush into ``sent``."""
+    rng = random.Random(seed)
+    clock = iter(range(10**9))
+    publisher = ChunkPublisher(sent.append, chunk_bytes=chunk_bytes)
+    with TelemetryWriter(path, flush_every=3, wall=lambda: float(next(clock)), on_flush=publisher) as writer:
+        for k in range(records):
+            writer.write({"k": "tick", "t": k * 0.01, "v": {"x": [rng.random()]}, "age": {"f2": 0.01}})
+    publisher.end(writer.offset)
+
+
+def _serve(path: Path) -> Callable[[str, str, float], Awaitable[list[bytes]]]:
+    answer = file_server(path)
+
+    async def fetch(key: str, parameters: str, timeout: float) -> list[bytes]:
+        reply = answer(parameters)
+        return [] if reply is None else [reply]
+
+    return fetch
+
+
+def test_lost_duplicated_and_reordered_chunks_rebuild_the_file_exactly(tmp_path: Path) -> None:
+    sent: list[bytes] = []
+    _write(tmp_path / "agent.telemetry", 2000, sent)
+    rng = random.Random(1)
+    delivered = [c for c in sent if rng.random() > 0.3] + rng.sample(sent, 20)  # 30 % lost, 20 duplicates
+    end = [c for c in delivered if decode_chunk(c).end]
+    body = [c for c in delivered if not decode_chunk(c).end]
+    rng.shuffle(body)
+    copy = StreamAssembler(tmp_path / "copy.telemetry")
+    for payload in body + end:
+        copy.on_payload(payload)
+    assert copy.holes() and copy.stats.duplicates > 0
+    asyncio.run(fill_holes(copy, _serve(tmp_path / "agent.telemetry"), "files/f1"))
+    copy.close()
+    assert (tmp_path / "copy.telemetry").read_bytes() == (tmp_path / "agent.telemetry").read_bytes()
+    assert copy.stats.fetched_bytes > 0 and copy.stats.missing_bytes == 0
+
+
+def test_a_collector_that_saw_nothing_fetches_it_all(tmp_path: Path) -> None:
+    _write(tmp_path / "agent.telemetry", 30_000, [])  # > MAX_REPLY_BYTES: several queries
+    assert (tmp_path / "agent.telemetry").stat().st_size > 2 * MAX_REPLY_BYTES
+    copy = StreamAssembler(tmp_path / "copy.telemetry")
+    asyncio.run(fill_holes(copy, _serve(tmp_path / "agent.telemetry"), "files/f1"))
+    copy.close()
+    assert (tmp_path / "copy.telemetry").read_bytes() == (tmp_path / "agent.telemetry").read_bytes()
+
+
+def test_a_restarted_writer_rewrites_its_torn_tail(tmp_path: Path) -> None:
+    path, sent = tmp_path / "agent.telemetry", []
+    _write(path, 500, sent)
+    with open(path, "ab") as f:  # the crash: half a record at the end, already streamed
+        torn = msgpack.packb({"k": "tick", "t": 99.0, "v": {"x": [1.0]}})[:9]
+        f.write(torn)
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn)))
+    _write(path, 300, sent, seed=2)  # the restarted agent drops the torn tail and appends from there
+    copy = StreamAssembler(tmp_path / "copy.telemetry")
+    for payload in sent:
+        copy.on_payload(payload)
+    assert copy.holes() == []
+    copy.close()
+    assert (tmp_path / "copy.telemetry").read_bytes() == path.read_bytes()
+    assert len(read_records(tmp_path / "copy.telemetry")) == 800
+
+
+@pytest.mark.parametrize(("payload", "reason"), [
+    (b"\xc1", "undecodable"),
+    (msgpack.packb([1, 2]), "undecodable"),  # no arrays at all
+    (msgpack.packb({"o": -1, "d": b""}), "malformed"),
+    (msgpack.packb({"o": True, "d": b""}), "malformed"),
+    (msgpack.packb({"o": 0, "d": "text"}), "malformed"),
+    (msgpack.packb({"o": 0, "d": b"", "x": 1}), "malformed"),
+    (msgpack.packb({"o": 0, "d": b"ab", "e": True}), "malformed"),
+    (msgpack.packb({"o": 2**40, "d": b"ab"}), "malformed"),
+    (msgpack.packb({"o": 0, "d": b"\0" * (MAX_REPLY_BYTES + 300)}), "oversized"),
+    (msgpack.packb({"o": 0, "d": b"\0" * (MAX_REPLY_BYTES + 1)}), "undecodable"),  # past max_bin_len
+])
+def test_a_bad_chunk_is_refused_and_counted(tmp_path: Path, payload: bytes, reason: str) -> None:
+    copy = StreamAssembler(tmp_path / "copy.telemetry")
+    copy.on_payload(payload)
+    copy.close()
+    assert dict(copy.stats.refused) == {reason: 1} and copy.stats.bytes == 0
+
+
+def test_the_file_server_bounds_what_it_answers(tmp_path: Path) -> None:
+    path = tmp_path / "f.telemetry"
+    path.write_bytes(bytes(range(256)) * 4096)  # 1 MiB
+    answer = file_server(path)
+    whole = decode_chunk(answer("from=0;to=99999999"))
+    assert len(whole.data) == MAX_REPLY_BYTES and whole.size == 1024 * 1024
+    assert decode_chunk(answer("from=10;to=20")).data == bytes(range(10, 20))
+    assert answer("from=x") is None and answer("from=5;to=1") is None and answer("from=-3") is None
+    assert decode_chunk(answer("from=2000000")).data == b""  # past the end: empty, with the size
+    assert file_server(tmp_path / "missing")("from=0") is None
