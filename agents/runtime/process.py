@@ -6,6 +6,10 @@ liveliness token, then waits for a coordinator's start message (``t0``, the shar
 counted by reason, logged at most every :data:`START_LOG_INTERVAL_S` and ignored. It stops at the end of
 the run, on SIGINT/SIGTERM, or when the coordinator that started it has been gone for
 :data:`ORPHAN_GRACE_S` (a partition shorter than that is ridden out); its session is always closed.
+
+Its telemetry file is also streamed over Zenoh and served on a queryable
+(:mod:`~lftrack.agents.runtime.telemetry_stream`); with ``linger`` the agent keeps serving it after the end
+until the collector releases it, so a collector on another machine needs no shared disk.
 """
 
 from __future__ import annotations
@@ -140,6 +144,8 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             start = asdict(StartMessage(opts.t0, opts.duration or scenario.duration,
                                         opts.speed or scenario.runtime.speed))
         else:
+            _log.info("%s: waiting for the start message on %s (from lftrack run or lftrack collect)",
+                      opts.agent_id, control_key(opts.run))
             waiter = asyncio.ensure_future(stop.wait())
             done, _ = await asyncio.wait({started, waiter}, timeout=opts.start_timeout,
                                          return_when=asyncio.FIRST_COMPLETED)

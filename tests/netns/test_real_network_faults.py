@@ -20,6 +20,7 @@ import pytest
 from lftrack.agents.analysis.timeseries_io import load_npz
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.testing.netns import NetnsLab
+from lftrack.agents.testing.soundness import assert_sound
 from lftrack.scenarios import Scenario
 
 pytestmark = [pytest.mark.netns, pytest.mark.slow, pytest.mark.timeout(150)]
@@ -96,16 +97,15 @@ def _error(out: Path) -> tuple[np.ndarray, np.ndarray]:
     return ts["t"], np.abs(ts["x"] - ts["x0"][:, None, :]).max(axis=(1, 2))
 
 
-def _assert_sound(metrics: dict[str, Any]) -> None:
-    """The run itself was sound: every agent ran to the end and held its tick (else the timings mean nothing)."""
+def _assert_sound(metrics: dict[str, Any], out: Path) -> None:
+    """The run itself was sound: every agent ran to the end, every tick slot was ticked or counted missed, and
+    the run equals its own replay (:mod:`lftrack.agents.testing.soundness`; faults here cut links, so delivery
+    is not asked for)."""
     for agent, stats in metrics["network"]["agents"].items():
         early = [e for e in stats["events"] if e["what"] == "stopped early"]
         assert not early, (f"{agent} stopped early at t = {early[0]['t']:.1f} s: it lost the coordinator's session "
                            "(a starved process misses the 2 s lease: is the machine overloaded?)")
-        on_time = stats["on_time_fraction"] or 0.0  # None: no tick at all
-        assert on_time >= 0.8, (f"{agent} kept only {on_time:.0%} of its {stats['ticks']} ticks on time (exit code "
-                                f"{metrics['launcher']['exit_codes'][agent]}): the machine is overloaded, the "
-                                "timings are not meaningful")
+    assert_sound(out, min_delivery=0.0)
 
 
 def _assert_clean_links(out: Path, start: float, end: float, speed: float, *, spare: str = "",
@@ -139,7 +139,7 @@ def test_random_packet_drop_on_the_leader_link_makes_its_data_old(
     out = tmp_path / "run"
     duration = 30.0
     metrics = lab.run(sc, out, duration=duration, speed=SPEED, schedule=[(0.0, lambda: lab.drop("leader", "f1", 0.3))])
-    _assert_sound(metrics)
+    _assert_sound(metrics, out)
     link = metrics["network"]["links"]["leader->f1"]
     age = _age_ms(out, "leader", "f1", 2.0, duration, SPEED)
     p50, p95 = np.percentile(age, 50), np.percentile(age, 95)
@@ -170,7 +170,7 @@ def test_cut_of_the_leader_link_is_detected_within_the_lease_and_tracking_recove
     out = tmp_path / "run"
     metrics = lab.run(sc, out, duration=duration, speed=speed,
                       schedule=[(cut, lambda: lab.cut("leader", "f1")), (heal, lambda: lab.heal("leader", "f1"))])
-    _assert_sound(metrics)
+    _assert_sound(metrics, out)
     t_cut, t_cut_in = _fault(metrics, "cut")
     t_heal, _ = _fault(metrics, "heal")
     down = _link_event(metrics, "tcp down", t_cut, "leader", "f1")
@@ -218,7 +218,7 @@ def test_an_isolated_follower_does_not_stall_the_healthy_ones(
     out = tmp_path / "run"
     metrics = lab.run(sc, out, duration=duration, speed=SPEED, cfg=cfg,
                       schedule=[(iso, lambda: lab.isolate("f3")), (rejoin, lambda: lab.rejoin("f3"))])
-    _assert_sound(metrics)
+    _assert_sound(metrics, out)
     (t_iso, t_iso_in), (t_back, _) = _fault(metrics, "isolate"), _fault(metrics, "rejoin")
     worst = {f"{s}->{d}": round(float(_age_ms(out, s, d, t_iso, t_back, SPEED).max())) for s, d in CLEAN
              if "f3" not in (s, d)}
@@ -252,7 +252,7 @@ def test_nfqueue_delay_adds_its_delay_to_the_message_age(
     lab = netns_lab(sc.agent_ids)
     out = tmp_path / "run"
     metrics = lab.run(sc, out, duration=duration, speed=SPEED, schedule=[(start, lambda: lab.delay("f1", "f2", delay))])
-    _assert_sound(metrics)
+    _assert_sound(metrics, out)
     _, t_on = _fault(metrics, "delay")
     settle = 0.5 * SPEED  # half a wall second
     added = {}
