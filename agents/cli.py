@@ -9,6 +9,22 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from lftrack.agents.cli_args import (
+    agent_id,
+    bound,
+    cfg_entry,
+    existing_file,
+    finite_float,
+    folder,
+    non_negative_int,
+    non_negatives,
+    out_dir,
+    out_file,
+    positive_float,
+    positive_int,
+    probabilities,
+    run_id,
+)
 from lftrack.scenarios import ScenarioError
 
 __all__ = ["main"]
@@ -73,12 +89,32 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from lftrack.agents.simulate import simulate_to_dir
 
     scenario = scenarios.load(args.scenario)
+    _check_size(scenario, args, reference=True)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "simulate")
     metrics = simulate_to_dir(scenario, out, dt=args.dt, method=args.method, duration=args.duration)
     print(summary_table(metrics))
     _print_health(metrics)
+    _print_status(out)
     print(f"run directory: {out}")
     return 0
+
+
+def _check_size(scenario: Any, args: argparse.Namespace, *, reference: bool = False) -> None:
+    """The resource guard (:func:`lftrack.scenarios.check_run_size`) on the scenario with this command's flags."""
+    from lftrack.scenarios import check_run_size
+
+    given = {k: getattr(args, k, None) for k in ("duration", "dt", "rate")}
+    check_run_size(scenario, duration=given["duration"], dt=given["dt"], rate_hz=given["rate"], reference=reference,
+                   keys={("rate_hz" if k == "rate" else k): f"--{k}" for k, v in given.items() if v is not None})
+
+
+def _print_status(out: Path) -> None:
+    """A run that did not end ``complete`` (``diverged``) says so, with the reason from ``status.json``."""
+    import json
+
+    status = json.loads((out / "status.json").read_text())
+    if status["state"] != "complete":
+        print(f"status: {status['state']}: {status['detail']}")
 
 
 def _print_health(metrics: dict[str, Any]) -> None:
@@ -95,6 +131,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from lftrack.agents.rundir import default_out_dir
 
     scenario = scenarios.load(args.scenario)
+    _check_size(scenario, args)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "run")
     if args.virtual:
         from lftrack.agents.runtime.virtual import run_virtual_to_dir
@@ -109,6 +146,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if dev:
         print(f"deviation from the ideal run of the same tick: x max {dev['max']:.3e}, rms {dev['rms']:.3e}")
     _print_health(metrics)
+    _print_status(out)
     print(f"run directory: {out}")
     return 0
 
@@ -139,6 +177,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack.agents.sweep import sweep
 
     scenario = _with_overrides(scenarios.load(args.scenario), args)
+    _check_size(scenario, args)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
     table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
     grid = table.grid("tail_error")
@@ -160,7 +199,6 @@ def _with_overrides(scenario: Any, args: argparse.Namespace) -> Any:
     import dataclasses
 
     from lftrack.agents.core.algorithms import AlgorithmError, get_algorithm
-    from lftrack.scenarios import ScenarioError
 
     if args.algorithm:
         try:
@@ -175,16 +213,6 @@ def _with_overrides(scenario: Any, args: argparse.Namespace) -> Any:
         scenario = dataclasses.replace(scenario, runtime=dataclasses.replace(scenario.runtime, rate_hz=args.rate,
                                                                              rates={}))
     return scenario
-
-
-def _floats(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values or any(v < 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers >= 0, got {text!r}")
-    return values
 
 
 def cmd_compose(args: argparse.Namespace) -> int:
@@ -243,26 +271,6 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bound(text: str) -> float | None:
-    return None if text.lower() == "none" else _positive(text)
-
-
-def _folder(text: str) -> str:
-    if not Path(text).is_dir():
-        raise argparse.ArgumentTypeError(f"no such folder: {text!r}")
-    return text
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
-
-
 def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
     """The session flags of zenoh's own examples."""
     p.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
@@ -270,9 +278,10 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
                    help="zenoh endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable)")
     p.add_argument("-l", "--listen", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    p.add_argument("-c", "--config", help=f"zenoh configuration file (default: ${ZENOH_CONFIG_ENV} if set, as zenoh's "
+    p.add_argument("-c", "--config", type=existing_file,
+                   help=f"zenoh configuration file (default: ${ZENOH_CONFIG_ENV} if set, as zenoh's "
                    "own tools; else zenoh's defaults)")
-    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", type=cfg_entry,
                    help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
 
 
@@ -293,69 +302,71 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="ideal-graph reference run of a scenario")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one (e.g. paper-first-order)")
-    p.add_argument("--out", help="run directory (default: runs/<scenario>-simulate-<time>)")
+    p.add_argument("--out", type=out_dir, help="run directory (default: runs/<scenario>-simulate-<time>)")
     p.add_argument("--method", choices=("euler", "rk4"), help="integrator (default: the scenario's)")
-    p.add_argument("--dt", type=_positive, help="fixed step in seconds (default: the scenario's)")
-    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--dt", type=positive_float, help="fixed step in seconds (default: the scenario's)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
     p.set_defaults(handler=cmd_simulate)
 
     p = sub.add_parser("run", help="the scenario as real agent processes over Zenoh (or --virtual)")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--out", help="run directory (default: runs/<scenario>-run-<time>)")
-    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second (default: the scenario's)")
-    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", type=out_dir, help="run directory (default: runs/<scenario>-run-<time>)")
+    p.add_argument("--speed", type=positive_float, help="simulated seconds per wall second (default: the scenario's)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
-    p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of tick jitter and link faults (real and virtual alike)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
-    p.add_argument("--id", required=True, help="agent id: leader, f1, f2, ...")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--id", required=True, type=agent_id, help="agent id: leader, f1, f2, ...")
+    p.add_argument("--run", default="lftrack", type=run_id, help="run id shared by every agent of the run")
     _add_zenoh_flags(p)
-    p.add_argument("--out", default="telemetry", help="folder for this agent's telemetry file")
-    p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
-    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second, with --t0")
-    p.add_argument("--duration", type=_positive, help="simulated seconds, with --t0")
-    p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
-    p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
+    p.add_argument("--out", default="telemetry", type=out_dir, help="folder for this agent's telemetry file")
+    p.add_argument("--t0", type=finite_float,
+                   help="start at this wall time (epoch s) instead of waiting for a coordinator")
+    p.add_argument("--speed", type=positive_float, help="simulated seconds per wall second, with --t0")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds, with --t0")
+    p.add_argument("--start-timeout", type=positive_float, default=120.0, help="seconds to wait for the start message")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the tick jitter")
     p.set_defaults(handler=cmd_agent)
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--delay", type=_floats, default=[0, 0.01, 0.05, 0.1, 0.2],
+    p.add_argument("--delay", type=non_negatives, default=[0, 0.01, 0.05, 0.1, 0.2],
                    help="constant delays in s, comma list (default: 0,0.01,0.05,0.1,0.2)")
-    p.add_argument("--loss", type=_floats, default=[0, 0.1, 0.3, 0.5],
+    p.add_argument("--loss", type=probabilities, default=[0, 0.1, 0.3, 0.5],
                    help="Bernoulli loss probabilities, comma list (default: 0,0.1,0.3,0.5)")
-    p.add_argument("--seeds", type=int, default=1, help="runs per cell with different seeds (default: 1)")
-    p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default: 1)")
-    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
-    p.add_argument("--out", help="sweep directory (default: runs/<scenario>-sweep-<time>)")
+    p.add_argument("--seeds", type=positive_int, default=1, help="runs per cell with different seeds (default: 1)")
+    p.add_argument("--jobs", type=positive_int, default=1, help="parallel worker processes (default: 1)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--out", type=out_dir, help="sweep directory (default: runs/<scenario>-sweep-<time>)")
     p.add_argument("--algorithm", help="run the scenario with this algorithm instead (same order), e.g. leader-relay")
-    p.add_argument("--rate", type=_positive, help="every agent's tick rate, Hz (default: the scenario's)")
+    p.add_argument("--rate", type=positive_float, help="every agent's tick rate, Hz (default: the scenario's)")
     p.set_defaults(handler=cmd_sweep)
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", default="compose", help="run id of the stack")
-    p.add_argument("--speed", type=_positive, help="default simulated seconds per wall second (LFTRACK_SPEED)")
+    p.add_argument("--run", default="compose", type=run_id, help="run id of the stack")
+    p.add_argument("--speed", type=positive_float, help="default simulated seconds per wall second (LFTRACK_SPEED)")
     p.add_argument("--image", default="lftrack:latest", help="default image of the services (LFTRACK_IMAGE)")
-    p.add_argument("--out", help="write the file here instead of printing it")
-    p.add_argument("--pythonpath", type=_folder, help="folder of algorithm plug-ins the scenario names (module:NAME): "
+    p.add_argument("--out", type=out_file, help="write the file here instead of printing it")
+    p.add_argument("--pythonpath", type=folder, help="folder of algorithm plug-ins the scenario names (module:NAME): "
                    "mounted read-only into every container and put on PYTHONPATH")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--run", default="lftrack", type=run_id, help="run id shared by every agent of the run")
     _add_zenoh_flags(p)
     p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
-    p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")
-    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second (default: the scenario's)")
-    p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
-    p.add_argument("--presence-timeout", type=_positive, default=60.0,
+    p.add_argument("--out", type=out_dir, help="run directory (default: runs/<scenario>-collect-<time>)")
+    p.add_argument("--speed", type=positive_float, help="simulated seconds per wall second (default: the scenario's)")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--presence-timeout", type=positive_float, default=60.0,
                    help="seconds to wait for every agent's liveliness token")
-    p.add_argument("--require-tracking", type=_bound, default=None, metavar="BOUND",
+    p.add_argument("--require-tracking", type=bound, default=None, metavar="BOUND",
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
                         "(default none)")
     p.set_defaults(handler=cmd_collect)

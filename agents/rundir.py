@@ -1,13 +1,15 @@
 """The run directory: what every run (ideal, distributed, virtual) leaves behind.
 
 ``status.json`` is written first with ``state = "running"`` and rewritten at the end as ``complete``,
-``interrupted`` or ``failed`` with a reason, so a directory is never half-written without saying so. It also
+``diverged`` (a non-finite or overflowing state, :mod:`lftrack.agents.analysis.divergence`), ``interrupted`` or
+``failed`` with a reason, so a directory is never half-written without saying so. It also
 lists the run's health ``warnings`` (:mod:`lftrack.agents.analysis.health`): a run is ``complete`` with
 warnings, never silently fine.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Mapping
@@ -17,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from lftrack.agents.analysis import divergence as divergence_mod
 from lftrack.agents.analysis import health as health_mod
 from lftrack.agents.analysis import metrics as metrics_mod
 from lftrack.agents.analysis import report as report_mod
@@ -73,6 +76,7 @@ class RunDir:
         self.kind = kind
         self.path.mkdir(parents=True, exist_ok=True)
         self.warnings: list[str] = []  # the health warnings of the results, once written
+        self.diverged: str | None = None  # why the results left the doubles, once written
         self.set_state("running")
 
     def set_state(self, state: str, detail: str = "") -> None:
@@ -97,6 +101,14 @@ class RunDir:
         ``metrics["health"]`` is computed here when missing (``baseline``: the no-observer baseline run to
         compare with). ``extra_metrics`` join them either way. The health warnings go to ``status.json``.
         """
+        self.diverged = divergence_mod.divergence(ts, meta, metrics)
+        with np.errstate(all="ignore") if self.diverged else contextlib.nullcontext():  # inf metrics, plots
+            return self._write_results(ts, meta, ideal, metrics, extra_metrics, extra_sections, figures, baseline)
+
+    def _write_results(self, ts: Mapping[str, np.ndarray], meta: dict[str, Any],
+                       ideal: Mapping[str, np.ndarray] | None, metrics: Mapping[str, Any] | None,
+                       extra_metrics: Mapping[str, Any] | None, extra_sections: dict[str, str] | None,
+                       figures: bool, baseline: Mapping[str, np.ndarray] | None) -> dict[str, Any]:
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
         if metrics is None:
@@ -120,7 +132,7 @@ class RunDir:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: object) -> None:
         if exc_type is None:
-            self.set_state("complete")
+            self.set_state(*("diverged", self.diverged) if self.diverged else ("complete",))
         elif issubclass(exc_type, KeyboardInterrupt):
             self.set_state("interrupted", "stopped by SIGINT/SIGTERM before the results were written")
         else:

@@ -1,5 +1,6 @@
 """Shipped scenario files, the loader that validates them, and the ``[network]`` table <-> fault model."""
 
+from lftrack.scenarios._limits import ALLOW_LARGE_ENV, LIMITS, check_run_size
 from lftrack.scenarios._network import network_spec, parse_network
 from lftrack.scenarios._spec import scenario_spec
 from lftrack.scenarios.loader import (
@@ -13,5 +14,5 @@ from lftrack.scenarios.loader import (
     shipped,
 )
 
-__all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "network_spec", "parse",
-           "parse_network", "resolve", "scenario_spec", "shipped"]
+__all__ = ["ALLOW_LARGE_ENV", "LIMITS", "RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings",
+           "check_run_size", "load", "network_spec", "parse", "parse_network", "resolve", "scenario_spec", "shipped"]

@@ -74,7 +74,7 @@ class Key:
 
 _KIND_TEXT = {"numbers": "list of numbers", "tables": "array of tables", "law": "law or number",
               "profile": "profile table, or a list of them (one per component)", "any": "any value",
-              "edges": "list of [i, j] or [i, j, weight]",
+              "edges": "list of [i, j] or [i, j, weight]", "followers": "list of follower numbers",
               "agent": "agent id", "agent or *": "agent id or `*`", "agent lists": "list of lists of agent ids"}
 
 _BUILDERS = ("ring", "line", "star", "complete", "grid", "random")
@@ -100,16 +100,16 @@ KEYS: tuple[Key, ...] = (
     Key("graph", "table", "the follower graph (undirected) and the leader weights b_i", REQUIRED),
     Key("graph.followers", "integer", "number of followers N (named f1..fN); required with `edges` and every "
         "builder but `grid`", minimum=1),
-    Key("graph.edges", "edges", "undirected edges between followers numbered 1..N, weight 1 unless given; "
-        "instead of `builder`"),
+    Key("graph.edges", "edges", "undirected edges between followers numbered 1..N (integers), weight 1 unless "
+        "given (a number > 0); instead of `builder`"),
     Key("graph.builder", "string", "a generated graph instead of `edges`", choices=_BUILDERS),
     Key("graph.leader_weights", "numbers", "b_i >= 0 per follower (N entries); required with `edges`; with a "
         "builder they replace `leader_to`", minimum=0.0),
-    Key("graph.leader_to", "numbers", "followers (1-based) the leader talks to with b_i = 1 (builders)", [1]),
+    Key("graph.leader_to", "followers", "followers (1..N, integers) the leader talks to with b_i = 1 (builders)", [1]),
     Key("graph.rows", "integer", "rows of a `grid` (follower r * cols + c + 1)", minimum=1),
     Key("graph.cols", "integer", "columns of a `grid`", minimum=1),
     Key("graph.extra_edges", "integer", "`random`: chords added to a random spanning tree", 0, minimum=0),
-    Key("graph.seed", "integer", "`random`: seed of the graph", 0),
+    Key("graph.seed", "integer", "`random`: seed of the graph", 0, minimum=0),
     Key("params", "table", "gains of the algorithm (the paper's names)"),
     Key("params.k1", "number", "controller (position) gain", 1.0, positive=True),
     Key("params.k2", "number", "velocity gain (second-order algorithms)", 2.0, positive=True),

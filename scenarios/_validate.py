@@ -18,7 +18,7 @@ import numpy as np
 from lftrack.scenarios import _schema
 from lftrack.scenarios._schema import REQUIRED, SchemaError
 
-__all__ = ["ScenarioError", "Table", "record_reads"]
+__all__ = ["MAX_DEPTH", "ScenarioError", "Table", "check_depth", "is_integer", "record_reads"]
 
 _UNSET: Any = object()
 _RECORDERS: list[set[str]] = []
@@ -146,7 +146,7 @@ class Table:
     def integer(self, name: str, default: int | None = None, *, minimum: int | None = None,
                 required: bool = False) -> int:
         value = self.raw(name, default, required=required)
-        if isinstance(value, bool) or not isinstance(value, int):
+        if not is_integer(value):
             raise self.error(name, f"expected an integer, got {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(name, f"expected an integer >= {minimum}, got {value!r}")
@@ -155,6 +155,8 @@ class Table:
     def numbers(self, name: str, *, length: int | None = None, minimum: float | None = None,
                 required: bool = False, default: Any = None) -> np.ndarray:
         value = self.raw(name, default, required=required)
+        if _has_bool(value):
+            raise self.error(name, f"expected a list of numbers, got {value!r} (true/false are not numbers)")
         try:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
@@ -166,6 +168,16 @@ class Table:
         if minimum is not None and np.any(arr < minimum):
             raise self.error(name, f"every entry must be >= {minimum}, got {value!r}")
         return arr
+
+    def indices(self, name: str, n: int, *, default: Any = None, what: str = "follower") -> list[int]:
+        """A non-empty list of 1-based ``what`` numbers in ``1..n`` (integers, not booleans), returned 0-based."""
+        value = self.raw(name, default)
+        if not isinstance(value, list) or not value:
+            raise self.error(name, f"expected a non-empty list of {what} numbers 1..{n}, got {value!r}")
+        for v in value:
+            if not is_integer(v) or not 1 <= v <= n:
+                raise self.error(name, f"expected {what} numbers 1..{n} (1-based integers), got {v!r} in {value!r}")
+        return [v - 1 for v in value]
 
     def boolean(self, name: str, default: bool | None = None, *, required: bool = False) -> bool:
         value = self.raw(name, default, required=required)
@@ -181,6 +193,35 @@ class Table:
         unknown = sorted(set(self.data) - allowed)
         if unknown:
             raise self.error(unknown[0], f"unknown key; allowed here: {sorted(allowed)}")
+
+
+def is_integer(value: Any) -> bool:
+    """``value`` is an int and not a bool (``True`` is an int in Python; 1.0 and "1" are not integers here)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _has_bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, list) and any(_has_bool(v) for v in value)
+
+
+MAX_DEPTH = 16
+"""Tables and lists nest at most this deep in a scenario file (the deepest declared key needs 5)."""
+
+
+def check_depth(source: str, data: Any) -> None:
+    """Refuse nesting deeper than :data:`MAX_DEPTH`, naming the key where it goes too deep (iterative: no recursion)."""
+    stack: list[tuple[Any, str, int]] = [(data, "", 0)]
+    while stack:
+        value, path, depth = stack.pop()
+        if depth > MAX_DEPTH:
+            raise ScenarioError(source, path or "<top level>", f"nested more than {MAX_DEPTH} levels deep; "
+                                "no scenario key needs that (see docs/scenarios.md)")
+        if isinstance(value, Mapping):
+            stack.extend((v, f"{path}.{k}" if path else str(k), depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend((v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value))
 
 
 def _same(a: Any, b: Any) -> bool:

@@ -23,8 +23,10 @@ from lftrack.agents.core.params import Params, Remedy
 from lftrack.agents.core.profiles import ProfileError, profile_from_spec
 from lftrack.agents.core.reference import Problem
 from lftrack.scenarios import _schema
+from lftrack.scenarios._graph import parse_graph
+from lftrack.scenarios._limits import check_run_size
 from lftrack.scenarios._network import parse_network
-from lftrack.scenarios._validate import ScenarioError, Table
+from lftrack.scenarios._validate import MAX_DEPTH, ScenarioError, Table, check_depth
 from lftrack.transport.faults import FaultModel
 
 __all__ = ["RuntimeSettings", "Scenario", "ScenarioError", "SimulationSettings", "load", "parse",
@@ -122,10 +124,31 @@ def load(name_or_path: str | Path) -> Scenario:
         raise ScenarioError(str(path), "<syntax>", f"not valid JSON: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(str(path), "<file>", f"cannot read: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(str(path), _deepest_key(text), f"nested more than {MAX_DEPTH} levels deep; no "
+                            "scenario key needs that (see docs/scenarios.md)") from None
     return parse(data, str(path))
 
 
+def _deepest_key(text: str) -> str:
+    """Where a file too deeply nested for the TOML/JSON parser first goes past :data:`MAX_DEPTH`: ``line N (key)``."""
+    depth, key, line = 0, "<top level>", 1
+    for row, content in enumerate(text.splitlines(), 1):
+        if depth == 0 and "=" in content:
+            key = content.split("=", 1)[0].strip().strip('"') or key
+        elif depth == 0 and ":" in content:
+            key = content.split(":", 1)[0].strip().strip('{"') or key
+        for ch in content:
+            depth += ch in "[{"
+            depth -= ch in "]}"
+            if depth > MAX_DEPTH + 1:
+                return f"{key} (line {row})"
+        line = row
+    return f"{key} (line {line})"
+
+
 def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
+    check_depth(source, data)
     top = Table(source, data)
     top.refuse_unknown()
     try:
@@ -135,7 +158,7 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     dim = top.get("dim")
     if dim > 3:
         raise top.error("dim", f"positions have 1, 2 or 3 components, got {dim}")
-    graph = _graph(top.table("graph", required=True))
+    graph = parse_graph(top.table("graph", required=True))
     n = graph.n
     leader_t = top.table("leader", required=True)
     leader_t.refuse_unknown()
@@ -152,7 +175,7 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
     except graphs.UnreachableLeaderError as exc:
         raise ScenarioError(source, "graph", str(exc)) from None
     faults = parse_network(top.raw("network", {}), agents=["leader", *graph.ids], source=source)
-    return Scenario(
+    scenario = Scenario(
         name=top.get("name", default=Path(source).stem),
         source=source,
         description=top.get("description"),
@@ -169,41 +192,12 @@ def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:
         assumed=_assumed(top.table("assumed")),
         raw=data,
     )
+    check_run_size(scenario)
+    return scenario
 
 
 def _assumed(t: Table) -> dict[str, Any]:
     return {name: t.raw(name) for name in t.data}
-
-
-def _graph(t: Table) -> graphs.Graph:
-    t.refuse_unknown()
-    try:
-        if t.has("edges"):
-            n = t.get("followers", required=True)
-            edges = t.raw("edges")
-            if not isinstance(edges, list) or not all(isinstance(e, list) for e in edges):
-                raise t.error("edges", "expected a list of [i, j] or [i, j, weight] (followers 1..N)")
-            zero_based = [(int(e[0]) - 1, int(e[1]) - 1, *e[2:]) for e in edges if len(e) >= 2]
-            if len(zero_based) != len(edges):
-                raise t.error("edges", "every edge is [i, j] or [i, j, weight]")
-            b = t.numbers("leader_weights", length=n, minimum=0.0, required=True)
-            return graphs.from_edges(n, zero_based, b)
-        builder = t.get("builder", required=True)
-        leader_to = [i - 1 for i in t.numbers("leader_to", default=t.default("leader_to")).astype(int)]
-        if builder == "grid":
-            g = graphs.grid(t.get("rows", required=True), t.get("cols", required=True), leader_to)
-        elif builder == "random":
-            g = graphs.random_connected(t.get("followers", required=True), t.get("extra_edges"), t.get("seed"),
-                                        leader_to)
-        else:
-            g = getattr(graphs, builder)(t.get("followers", required=True), leader_to)
-        if t.has("leader_weights"):
-            g = graphs.Graph(g.A, t.numbers("leader_weights", length=g.n, minimum=0.0))
-        return g
-    except graphs.UnreachableLeaderError:
-        raise
-    except (graphs.GraphError, IndexError) as exc:
-        raise t.error("", str(exc)) from None
 
 
 def _profiles(t: Table, dim: int) -> list:

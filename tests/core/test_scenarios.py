@@ -52,7 +52,7 @@ BASE = Path(scenarios.shipped()["paper-first-order"]).read_text()
     (("algorithm = \"first-order\"", "algorithm = \"fourth-order\""), "algorithm", "expected one of"),
     (("leader_weights = [1, 0, 0, 0, 0]", "leader_weights = [0, 0, 0, 0, 0]"), "graph", "not globally reachable"),
     (("kind = \"sine\"       # u0(t) = sin(0.2 pi t)", "kind = \"import os\""), "leader.input", "expected one of"),
-    (("edges = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1]]", "edges = [[1, 2], [2, 9]]"), "graph", "outside"),
+    (("edges = [[1, 2], [2, 3], [3, 4], [4, 5], [5, 1]]", "edges = [[1, 2], [2, 9]]"), "graph.edges[1]", "1..5"),
     (("[initial]\nx = [0, 3, 0, -2, 1, -1]   # leader first", "[initial]"), "initial.x", "missing"),
 ])
 def test_bad_scenarios_name_file_key_and_expectation(tmp_path: Path, edit: tuple[str, str], key: str,
