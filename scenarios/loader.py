@@ -8,6 +8,7 @@ settings of the reference simulator, the agent runtime and the network. See ``pa
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -131,20 +132,14 @@ def load(name_or_path: str | Path) -> Scenario:
 
 
 def _deepest_key(text: str) -> str:
-    """Where a file too deeply nested for the TOML/JSON parser first goes past :data:`MAX_DEPTH`: ``line N (key)``."""
-    depth, key, line = 0, "<top level>", 1
-    for row, content in enumerate(text.splitlines(), 1):
-        if depth == 0 and "=" in content:
-            key = content.split("=", 1)[0].strip().strip('"') or key
-        elif depth == 0 and ":" in content:
-            key = content.split(":", 1)[0].strip().strip('{"') or key
-        for ch in content:
-            depth += ch in "[{"
-            depth -= ch in "]}"
-            if depth > MAX_DEPTH + 1:
-                return f"{key} (line {row})"
-        line = row
-    return f"{key} (line {line})"
+    """Where a file too deeply nested for the TOML/JSON parser goes past :data:`MAX_DEPTH`: ``KEY (line N)``."""
+    depth = 0
+    for pos, ch in enumerate(text):
+        depth += (ch in "[{") - (ch in "]}")
+        if depth > MAX_DEPTH + 1:
+            keys = re.findall(r"""["']?([A-Za-z0-9_.-]+)["']?\s*[=:]""", text[:pos])
+            return f"{keys[-1] if keys else '<top level>'} (line {text.count(chr(10), 0, pos) + 1})"
+    return "<top level>"
 
 
 def parse(data: dict[str, Any], source: str = "<scenario>") -> Scenario:

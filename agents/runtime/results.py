@@ -203,8 +203,9 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, 
     """Analyse the run (:func:`analyse_run`, with the fault model it applied, default the scenario's) and write
     everything; ``extra`` joins the metrics (a coordinator's ``launcher.outages`` are shaded). Returns them."""
     outages = ((extra or {}).get("launcher") or {}).get("outages")
-    analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed, faults=faults,
-                           outages=outages)
+    with np.errstate(over="ignore", invalid="ignore"):  # |x_i - x0| may overflow: the run then ends "diverged"
+        analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed, faults=faults,
+                               outages=outages)
     net, dt = analysis.metrics["network"], analysis.metrics["ideal"]["dt"]
     lines = [f"- {name}: {a['ticks']} ticks, missed {a['missed_ticks']}, on time "
              f"{(a['on_time_fraction'] or 0) * 100:.1f}%, message age p50/p95 "
