@@ -75,7 +75,8 @@ def _needs_ro(case: Case) -> bool:
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
-def test_bad_input_exits_2_naming_file_key_and_expectation(case: Case, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+def test_bad_input_exits_2_naming_file_key_and_expectation(case: Case, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str],
                                                           request: pytest.FixtureRequest) -> None:
     ro = request.getfixturevalue("read_only") if _needs_ro(case) else None
     args, file = _args(case, tmp_path, ro)
