@@ -151,11 +151,17 @@ def _baseline(scenario: Scenario, ts: dict[str, np.ndarray] | None) -> dict[str,
 def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds: int = 1, jobs: int = 1,
           out: Path, duration: float | None = None) -> SweepTable:
     """Run the ``delays × losses`` grid (``seeds`` runs per cell, ``jobs`` processes); write the files to ``out``."""
-    if seeds < 1 or jobs < 1:
-        raise ValueError(f"seeds and jobs must be >= 1, got seeds={seeds}, jobs={jobs}")
+    for name, count in (("seeds", seeds), ("jobs", jobs)):
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {count!r}")
     if not delays or not losses:
         raise ValueError("give at least one delay and one loss probability")
-    _fault_model(max(delays), max(losses))  # refuses a bad grid before any work is done
+    for d in delays:  # refuses a bad grid before any work is done: delays finite >= 0, losses in [0, 1]
+        _fault_model(d, 0.0)
+    for p in losses:
+        _fault_model(0.0, p)
+    if duration is not None and not (isinstance(duration, int | float) and math.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a finite number > 0, got {duration!r}")
     delays, losses = [float(d) for d in delays], [float(p) for p in losses]
     duration = float(duration or scenario.duration)
     out = Path(out)

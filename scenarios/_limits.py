@@ -15,7 +15,7 @@ from typing import Any
 
 from lftrack.scenarios._validate import ScenarioError
 
-__all__ = ["ALLOW_LARGE_ENV", "LIMITS", "allow_large", "check_count", "check_run_size", "run_size"]
+__all__ = ["ALLOW_LARGE_ENV", "LIMITS", "allow_large", "check_count", "check_file_size", "check_run_size", "run_size"]
 
 ALLOW_LARGE_ENV = "LFTRACK_ALLOW_LARGE"
 """Set to ``1`` to run a scenario beyond :data:`LIMITS` anyway."""
@@ -26,6 +26,7 @@ LIMITS: Mapping[str, float] = {
     "steps": 1e7,  # steps of the reference simulator in one run (~0.2 ms each: ~30 min)
     "ticks": 1e7,  # agent ticks of one distributed or virtual run, all agents together
     "sample_bytes": 2e9,  # recorded time series of one run, float64
+    "file_bytes": 16e6,  # a scenario file (the shipped ones are ~2 kB)
 }
 _STEP_S = 2e-4  # measured cost of one reference step (RK4, 5 followers, one core): the time estimate only
 
@@ -58,6 +59,13 @@ def check_count(source: str, key: str, what: str, value: int) -> None:
     if value > limit and not allow_large():
         raise ScenarioError(source, key, f"{value:,} {what} exceeds the limit of {limit:,.0f} (one agent per "
                             f"follower, N x N matrices in the analysis); make it smaller, {_override()}")
+
+
+def check_file_size(source: str, size: int) -> None:
+    """Refuse a scenario file larger than ``LIMITS["file_bytes"]`` before reading it."""
+    if size > LIMITS["file_bytes"] and not allow_large():
+        raise ScenarioError(source, "<file>", f"{_bytes(size)} exceeds the limit of {_bytes(LIMITS['file_bytes'])} "
+                            f"for a scenario file; {_override()}")
 
 
 def run_size(*, followers: int, dim: int, series: int, duration: float, dt: float, record_dt: float,

@@ -25,7 +25,7 @@ from lftrack.agents.core.profiles import ProfileError, profile_from_spec
 from lftrack.agents.core.reference import Problem
 from lftrack.scenarios import _schema
 from lftrack.scenarios._graph import parse_graph
-from lftrack.scenarios._limits import check_run_size
+from lftrack.scenarios._limits import check_file_size, check_run_size
 from lftrack.scenarios._network import parse_network
 from lftrack.scenarios._validate import MAX_DEPTH, ScenarioError, Table, check_depth
 from lftrack.transport.faults import FaultModel
@@ -117,6 +117,7 @@ def load(name_or_path: str | Path) -> Scenario:
     """A scenario from a TOML file (or a ``.json`` file holding the same table), or a shipped name."""
     path = resolve(name_or_path)
     try:
+        check_file_size(str(path), path.stat().st_size)
         text = path.read_text(encoding="utf-8")
         data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -162,6 +162,8 @@ CASES: tuple[Case, ...] = (
           scenario(tables="[network.default]\nloss = 1.5")),
     _file("crash-unknown", 'crash of agent "f9"', "network.crash[0].agent", "unknown agent",
           scenario(tables='[[network.crash]]\nagent = "f9"\nat = 1.0')),
+    _file("file-huge", "a 17 MB scenario file", "<file>", "exceeds the limit of 16 MB",
+          scenario(tables="[assumed]\nnote = \"" + "x" * 17_000_000 + "\"")),
     Case("no-such-file", "a scenario that does not exist", ("check", "{tmp}/nope.toml"), "<file>", "no such file"),
     # --- flags: counts >= 1, probabilities in [0, 1], positive finite numbers, paths
     _flag("jobs-0", "`sweep --jobs 0` (traceback)", "sweep {good} --jobs 0", "--jobs", "integer >= 1"),

@@ -8,6 +8,7 @@ import json
 import os
 import subprocess
 import sys
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -143,3 +144,22 @@ def test_a_finite_run_stays_complete(tmp_path: Path, capsys: pytest.CaptureFixtu
     good.write_text(GOOD)
     assert cli.main(["simulate", str(good), "--out", str(tmp_path / "run")]) == 0
     assert json.loads((tmp_path / "run" / "status.json").read_text())["state"] == "complete"
+
+
+@pytest.mark.parametrize(("kw", "words"), [
+    ({"delays": [-0.1, 0.5]}, "delay"),  # only the largest was checked
+    ({"losses": [-0.2, 0.5]}, "probability"),
+    ({"seeds": -1}, "seeds must be an integer >= 1"),
+    ({"seeds": True}, "seeds must be an integer >= 1"),
+    ({"jobs": 0}, "jobs must be an integer >= 1"),
+    ({"jobs": 1.5}, "jobs must be an integer >= 1"),
+    ({"duration": float("inf")}, "duration must be a finite number > 0"),
+])
+def test_sweep_refuses_a_bad_grid_from_python_before_any_work(kw: dict, words: str, tmp_path: Path) -> None:
+    from lftrack.agents.sweep import sweep
+
+    args = {"delays": [0.0], "losses": [0.0], "seeds": 1, "jobs": 1, "duration": 2.0, **kw}
+    with pytest.raises(ValueError, match=words):
+        sweep(scenarios.parse(tomllib.loads(GOOD), "good.toml"), args.pop("delays"), args.pop("losses"),
+              out=tmp_path / "sweep", **args)
+    assert not (tmp_path / "sweep").exists()
