@@ -52,6 +52,13 @@ A scenario is a TOML file (or a JSON file holding the same table). Give its path
 file and summarises it. Every key is checked: an unknown key, a wrong type or a value out of range is refused with
 the file, the key and what is expected. Followers are numbered 1..N in the file (as in the paper) and named
 `f1`..`fN` on the network; the leader is `leader`. A default of `-` means optional: off, or empty, unless given.
+Follower numbers and integer keys are integers (never 1.9 or `true`); numbers are finite; nesting is at most
+{depth} levels deep.
+
+Resource guard: a file is refused (with what the run would take) beyond {followers} followers, {edges} edges,
+{steps:.0e} reference steps (`duration / simulation.dt`), {ticks:.0e} agent ticks (`duration` x every agent's rate),
+{gb:g} GB of recorded samples (`duration / simulation.record_dt`) or a file of {mb:g} MB; set
+`{env}=1` to run it anyway.
 
 A small complete file:
 
@@ -152,7 +159,12 @@ def _algorithms() -> list[str]:
 
 
 def _lines() -> Iterable[str]:
-    yield _HEADER.format(example=EXAMPLE)
+    from lftrack.scenarios._limits import ALLOW_LARGE_ENV, LIMITS
+    from lftrack.scenarios._validate import MAX_DEPTH
+
+    yield _HEADER.format(example=EXAMPLE, depth=MAX_DEPTH, followers=f"{LIMITS['followers']:,}",
+                         edges=f"{LIMITS['edges']:,}", steps=LIMITS["steps"], ticks=LIMITS["ticks"],
+                         gb=LIMITS["sample_bytes"] / 1e9, mb=LIMITS["file_bytes"] / 1e6, env=ALLOW_LARGE_ENV)
     for table in _tables():
         yield f"\n## {_table_title(table)}\n"
         yield "\n".join(_key_rows(table))
