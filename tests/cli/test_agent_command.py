@@ -34,7 +34,7 @@ def parsed(args: list[str]) -> dict[str, Any]:
 
 def expected(**values: Any) -> dict[str, Any]:
     """The agent's defaults, with ``values`` (keys as argparse names them) on top."""
-    return parsed(["agent", "--scenario", "-", "--id", "-"]) | values
+    return parsed(["agent", "--scenario", "-", "--id", "leader"]) | values  # --id is validated: a real one
 
 
 class Spy:

@@ -75,7 +75,10 @@ def test_check_refuses_a_bad_file_with_the_loaders_message(tmp_path: Path) -> No
     assert res.returncode == 2 and "runtime.rate: unknown key" in res.stderr
 
 
-def test_zenoh_config_is_read_from_the_environment_unless_c_is_given(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_zenoh_config_is_read_from_the_environment_unless_c_is_given(monkeypatch: pytest.MonkeyPatch,
+                                                                     tmp_path: Path) -> None:
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.json5").write_text("{}\n")  # -c must name an existing file
     base = ["agent", "--scenario", "paper-first-order", "--id", "f1"]
     monkeypatch.delenv("ZENOH_CONFIG", raising=False)
     assert cli._zenoh_options(cli.build_parser().parse_args(base)).config_file is None
