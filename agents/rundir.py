@@ -9,7 +9,6 @@ warnings, never silently fine.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from collections.abc import Mapping
@@ -101,14 +100,7 @@ class RunDir:
         ``metrics["health"]`` is computed here when missing (``baseline``: the no-observer baseline run to
         compare with). ``extra_metrics`` join them either way. The health warnings go to ``status.json``.
         """
-        self.diverged = divergence_mod.divergence(ts, meta, metrics)
-        with np.errstate(all="ignore") if self.diverged else contextlib.nullcontext():  # inf metrics, plots
-            return self._write_results(ts, meta, ideal, metrics, extra_metrics, extra_sections, figures, baseline)
-
-    def _write_results(self, ts: Mapping[str, np.ndarray], meta: dict[str, Any],
-                       ideal: Mapping[str, np.ndarray] | None, metrics: Mapping[str, Any] | None,
-                       extra_metrics: Mapping[str, Any] | None, extra_sections: dict[str, str] | None,
-                       figures: bool, baseline: Mapping[str, np.ndarray] | None) -> dict[str, Any]:
+        self.diverged = divergence_mod.divergence(ts, meta, metrics)  # the run then ends "diverged"
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
         if metrics is None:

@@ -75,5 +75,5 @@ def simulate_to_dir(scenario: Scenario, out: Path, **overrides: Any) -> dict[str
         run.write_json("scenario.json", scenario_record(scenario))
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging run ends "diverged" (RunDir), quietly
             ts, meta = ideal_run(scenario, **overrides)
-        baseline = baseline_run(scenario, dt=meta["dt"], method=meta["method"], duration=meta["duration"])
-        return run.write_results(ts, meta, baseline=baseline)
+            baseline = baseline_run(scenario, dt=meta["dt"], method=meta["method"], duration=meta["duration"])
+            return run.write_results(ts, meta, baseline=baseline)

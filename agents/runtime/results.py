@@ -213,8 +213,9 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, 
              for name, a in net["agents"].items()]
     sections = {"Network": "\n".join(lines),
                 "Ideal overlay": f"Dashed grey: the ideal graph with Euler at dt = {dt:g} s (the agents' tick)."}
-    return run.write_results(analysis.ts, analysis.meta, ideal=analysis.ideal, metrics=analysis.metrics,
-                             extra_metrics=extra, extra_sections=sections)
+    with np.errstate(over="ignore", invalid="ignore"):  # figures of an infinite error
+        return run.write_results(analysis.ts, analysis.meta, ideal=analysis.ideal, metrics=analysis.metrics,
+                                 extra_metrics=extra, extra_sections=sections)
 
 
 def _fmt(value: float | None) -> str:
