@@ -203,8 +203,9 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, 
     """Analyse the run (:func:`analyse_run`, with the fault model it applied, default the scenario's) and write
     everything; ``extra`` joins the metrics (a coordinator's ``launcher.outages`` are shaded). Returns them."""
     outages = ((extra or {}).get("launcher") or {}).get("outages")
-    analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed, faults=faults,
-                           outages=outages)
+    with np.errstate(over="ignore", invalid="ignore"):  # |x_i - x0| may overflow: the run then ends "diverged"
+        analysis = analyse_run(scenario, records, kind=kind, duration=duration, speed=speed, faults=faults,
+                               outages=outages)
     net, dt = analysis.metrics["network"], analysis.metrics["ideal"]["dt"]
     lines = [f"- {name}: {a['ticks']} ticks, missed {a['missed_ticks']}, on time "
              f"{(a['on_time_fraction'] or 0) * 100:.1f}%, message age p50/p95 "
@@ -212,8 +213,9 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, 
              for name, a in net["agents"].items()]
     sections = {"Network": "\n".join(lines),
                 "Ideal overlay": f"Dashed grey: the ideal graph with Euler at dt = {dt:g} s (the agents' tick)."}
-    return run.write_results(analysis.ts, analysis.meta, ideal=analysis.ideal, metrics=analysis.metrics,
-                             extra_metrics=extra, extra_sections=sections)
+    with np.errstate(over="ignore", invalid="ignore"):  # figures of an infinite error
+        return run.write_results(analysis.ts, analysis.meta, ideal=analysis.ideal, metrics=analysis.metrics,
+                                 extra_metrics=extra, extra_sections=sections)
 
 
 def _fmt(value: float | None) -> str:

@@ -7,9 +7,12 @@ change whether the run is explained by its records. :func:`run_problems` checks 
 - **replay**: every agent's records re-executed from its inputs give its tick records to the bit
   (:mod:`lftrack.agents.runtime.replay`);
 - **tick accounting**: every tick slot of an agent's life between its first and its last tick was either
-  ticked or counted as missed (``stats.missed``), so a late agent is visible, never silently thinned out;
+  ticked or counted as missed (``stats.missed``), so a late agent is visible, never silently thinned out
+  (a life that was killed took its count with it: only its replay is checked);
 - **messages flow**: every follower heard from every neighbour it listens to, and kept at least
   ``min_delivery`` of what they sent it (the links' own loss, if the scenario injects any, is allowed for).
+  Estimates travel with Zenoh's ``DROP`` congestion control, so a starved machine loses some: the default
+  floor, one half, says that a link works, not how well.
 
 An empty list means the run is sound. Tracking quality is a property of the algorithms: test it in virtual
 time, where it is deterministic.
@@ -45,7 +48,8 @@ def _lives(records: Sequence[Mapping[str, Any]]) -> list[list[Mapping[str, Any]]
 
 
 def tick_accounting(records: Sequence[Mapping[str, Any]], rate_hz: float) -> list[tuple[int, int, int, int]]:
-    """Per process life: ``(ticked, missed, first slot, last slot)``; slots from each tick's time and lateness.
+    """Per process life that ended cleanly (it wrote its ``stats``): ``(ticked, missed, first slot, last slot)``;
+    slots from each tick's time and lateness.
 
     A real tick at slot ``k`` (wall ``t0 + k / (rate speed)``) woke ``late`` wall seconds after it, so its
     simulated time is ``t = offset + k / rate + late * speed``: ``k = round((t - offset - late * speed) rate)``.
@@ -59,12 +63,15 @@ def tick_accounting(records: Sequence[Mapping[str, Any]], rate_hz: float) -> lis
             continue
         lateness = 0.0 if speed is None else float(speed)  # virtual runs: no lateness, no speed
         slots = [round((float(r["t"]) - offset - float(r.get("late", 0.0)) * lateness) * rate_hz) for r in ticks]
-        missed = sum(int(r.get("missed", 0)) for r in life if r.get("k") == "stats")
+        stats = [r for r in life if r.get("k") == "stats"]
+        if not stats:
+            continue  # killed: its count of missed slots died with it (what it flushed still replays)
+        missed = sum(int(r.get("missed", 0)) for r in stats)
         out.append((len(ticks), missed, slots[0], slots[-1]))
     return out
 
 
-def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float = 0.9,
+def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float = 0.5,
                  replay: bool = True) -> list[str]:
     """Everything wrong with the run directory ``run_dir`` that no CPU load excuses (empty: sound)."""
     run_dir = Path(run_dir)

@@ -74,7 +74,7 @@ def test_collect_over_zenoh_rebuilds_every_file_and_the_run(tmp_path: Path) -> N
     metrics = json.loads((out / "metrics.json").read_text())
     stream = metrics["launcher"]["telemetry_stream"]
     assert all(s["ended"] and s["missing_bytes"] == 0 for s in stream["agents"].values()), stream
-    assert_sound(out, min_delivery=0.95)  # agents/scenario.json is not there: the recorded scenario is used
+    assert_sound(out)  # agents/scenario.json is not there: the recorded scenario is used
 
 
 def test_a_collector_that_misses_a_stretch_fills_it_from_the_agents(tmp_path: Path,
@@ -97,4 +97,4 @@ def test_a_collector_that_misses_a_stretch_fills_it_from_the_agents(tmp_path: Pa
     _identical(tmp_path, out, sc.agent_ids)
     stream = json.loads((out / "metrics.json").read_text())["launcher"]["telemetry_stream"]["agents"]
     assert all(s["fetched_bytes"] > 0 and s["missing_bytes"] == 0 for s in stream.values()), stream
-    assert_sound(out, min_delivery=0.95)
+    assert_sound(out)

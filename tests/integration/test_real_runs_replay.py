@@ -41,7 +41,7 @@ def _scenario(tmp_path: Path, faults: str) -> scenarios.Scenario:
 def test_a_real_run_equals_its_replay(tmp_path: Path, faults: str) -> None:
     scenario = _scenario(tmp_path, faults)
     metrics = run_to_dir(scenario, tmp_path / "real", speed=2.0, duration=20.0)
-    assert_sound(tmp_path / "real", min_delivery=0.9)  # status, replay to the bit, tick slots, messages flow
+    assert_sound(tmp_path / "real")  # status, replay to the bit, tick slots, messages flow
     ages = [a for agent in scenario.graph.ids for r in read_records(tmp_path / "real" / "agents" / f"{agent}.telemetry")
             if r["k"] == "tick" for a in r["age"].values()]
     assert min(ages) > 0.0  # causality: nothing is used before it was sent

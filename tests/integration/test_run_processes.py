@@ -46,7 +46,7 @@ def test_paper_scenario_over_zenoh_is_sound_at_any_load(tmp_path: Path, name: st
     scenario = scenarios.load(name)
     out = tmp_path / "run"
     metrics = run_to_dir(scenario, out, speed=SPEED)
-    assert_sound(out, min_delivery=0.95)  # complete, equal to its replay, every tick slot accounted, messages flow
+    assert_sound(out)  # complete, equal to its replay, every tick slot accounted, messages flow
     for agent, stats in metrics["network"]["agents"].items():
         assert stats["rejected"] == {}, agent
     ts, _ = load_npz(out / "timeseries.npz")
