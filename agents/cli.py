@@ -1,4 +1,8 @@
-"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | scenarios | check``."""
+"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | status | scenarios | check``.
+
+Exit codes: 0 done; 1 the run failed or was degraded (an agent died, a write failed during the run: the run
+directory says why); 2 bad input (a scenario, a flag, an ``--out`` that cannot be used); 130 interrupted.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from lftrack.agents.runlock import RunDirError
 from lftrack.scenarios import ScenarioError
 
 __all__ = ["main"]
@@ -43,11 +48,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"lftrack: scenario error: {exc}", file=sys.stderr)
         return 2
+    except RunDirError as exc:
+        print(f"lftrack: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("lftrack: interrupted", file=sys.stderr)
         return 130
     except RuntimeError as exc:  # a run that could not complete: the run directory says so too
         print(f"lftrack: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a write failed during the run (disk full, folder gone): status.json says so if it can
+        notes = "".join(f"; {n}" for n in getattr(exc, "__notes__", []))
+        print(f"lftrack: I/O error: {exc.strerror or exc}{f': {exc.filename}' if exc.filename else ''}{notes}",
+              file=sys.stderr)
         return 1
 
 
@@ -74,7 +87,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "simulate")
-    metrics = simulate_to_dir(scenario, out, dt=args.dt, method=args.method, duration=args.duration)
+    metrics = simulate_to_dir(scenario, out, force=args.force, dt=args.dt, method=args.method,
+                              duration=args.duration)
     print(summary_table(metrics))
     _print_health(metrics)
     print(f"run directory: {out}")
@@ -110,7 +124,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"deviation from the ideal run of the same tick: x max {dev['max']:.3e}, rms {dev['rms']:.3e}")
     _print_health(metrics)
     print(f"run directory: {out}")
-    return 0
+    for death in metrics.get("deaths", []):
+        print(f"lftrack: degraded: {death['agent']} {death['reason']} at t = {death['t']:.2f} s; its data ends "
+              "there (report.md)", file=sys.stderr)
+    return 1 if metrics.get("deaths") else 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from lftrack.agents.rundir import read_status
+
+    status = read_status(Path(args.run_dir))
+    if status is None:
+        print(f"lftrack status: no readable status.json in {args.run_dir} (not a run directory?)", file=sys.stderr)
+        return 2
+    print(f"{status.get('state')} (lftrack {status.get('kind')}, updated {status.get('updated')})")
+    if status.get("detail"):
+        print(f"  {status['detail']}")
+    for warning in status.get("warnings", []):
+        print(f"  warning: {warning}")
+    return {"complete": 0, "running": 3}.get(status.get("state", ""), 1)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -297,6 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("euler", "rk4"), help="integrator (default: the scenario's)")
     p.add_argument("--dt", type=_positive, help="fixed step in seconds (default: the scenario's)")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
+    p.add_argument("--force", action="store_true", help="replace the results of another kind of run in --out")
     p.set_defaults(handler=cmd_simulate)
 
     p = sub.add_parser("run", help="the scenario as real agent processes over Zenoh (or --virtual)")
@@ -359,6 +392,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
                         "(default none)")
     p.set_defaults(handler=cmd_collect)
+
+    p = sub.add_parser("status", help="the state of a run directory (exit 0 complete, 3 running, 1 otherwise)",
+                       description="Print status.json of RUN_DIR; a 'running' run whose process is gone is "
+                                   "reported (and recorded) as 'abandoned'.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory")
+    p.set_defaults(handler=cmd_status)
 
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one a line")
     p.set_defaults(handler=cmd_scenarios)

@@ -56,14 +56,16 @@ class Progress:
         self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}% {elapsed:6.1f}s{left}{tail}")
         self.stream.flush()
 
-    def close(self) -> None:
+    def close(self, *, finished: bool = True) -> None:
+        """End the line; ``finished``: show the bar full (not when the work was interrupted or failed)."""
         if self.enabled:
-            self.update(self.total, self._extra)
+            if finished:
+                self.update(self.total, self._extra)
             self.stream.write("\n")
             self.stream.flush()
 
     def __enter__(self) -> Progress:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: type[BaseException] | None, *exc: object) -> None:
+        self.close(finished=exc_type is None)

@@ -69,9 +69,12 @@ def ideal_run(scenario: Scenario, *, dt: float | None = None, method: str | None
     return ts, run_meta(scenario, dt=sim.dt, method=sim.method, duration=T, kind="ideal")
 
 
-def simulate_to_dir(scenario: Scenario, out: Path, **overrides: Any) -> dict[str, Any]:
-    """Ideal run → ``out``: timeseries, metrics, figures, report. Returns the metrics."""
-    with RunDir(out, "simulate") as run:
+def simulate_to_dir(scenario: Scenario, out: Path, *, force: bool = False, **overrides: Any) -> dict[str, Any]:
+    """Ideal run → ``out``: timeseries, metrics, figures, report. Returns the metrics.
+
+    ``out`` may hold an earlier ``simulate`` run (replaced); a folder of another kind of run (``lftrack run``,
+    ``--virtual``, a sweep) is refused with :class:`~lftrack.agents.rundir.RunDirInUse` unless ``force``."""
+    with RunDir(out, "simulate", force=force) as run:
         run.write_json("scenario.json", scenario_record(scenario))
         ts, meta = ideal_run(scenario, **overrides)
         baseline = baseline_run(scenario, dt=meta["dt"], method=meta["method"], duration=meta["duration"])

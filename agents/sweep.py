@@ -33,6 +33,7 @@ import numpy as np
 from lftrack.agents.analysis.health import baseline_name
 from lftrack.agents.analysis.metrics import TAIL_WINDOW_S, compute_metrics
 from lftrack.agents.progress import Progress
+from lftrack.agents.rundir import RunDir
 from lftrack.agents.runtime.results import analyse_run, baseline_reference, ideal_reference, ideal_summary
 from lftrack.agents.runtime.virtual import simulate_virtual
 from lftrack.scenarios import Scenario
@@ -158,8 +159,12 @@ def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds
     _fault_model(max(delays), max(losses))  # refuses a bad grid before any work is done
     delays, losses = [float(d) for d in delays], [float(p) for p in losses]
     duration = float(duration or scenario.duration)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    with RunDir(Path(out), "sweep") as rundir:  # status.json: running, then complete, interrupted or failed
+        return _sweep(scenario, delays, losses, seeds=seeds, jobs=jobs, out=rundir.path, duration=duration)
+
+
+def _sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds: int, jobs: int, out: Path,
+           duration: float) -> SweepTable:
     with np.errstate(all="ignore"):
         ideal_ts = ideal_reference(scenario, duration)
         baseline_ts = baseline_reference(scenario, duration)
@@ -175,9 +180,13 @@ def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds
             with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
                 futures = [pool.submit(run_cell, scenario, d, p, s, duration, ideal_ts, baseline_ts)
                            for d, p, s in tasks]
-                for future in as_completed(futures):
-                    runs.append(future.result())
-                    bar.update(len(runs))
+                try:
+                    for future in as_completed(futures):
+                        runs.append(future.result())
+                        bar.update(len(runs))
+                except BaseException:  # interrupted: start no more cells
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    raise
     runs.sort(key=lambda r: (delays.index(r["delay"]), losses.index(r["loss"]), r["seed"]))
     table = SweepTable(delays, losses, runs, _cells(runs, delays, losses, ideal), ideal, out,
                        _baseline(scenario, baseline_ts))

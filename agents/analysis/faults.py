@@ -7,8 +7,9 @@ records, so this package needs nothing from the transport layer.
 
     {"model": {...},                                   # the [network] table that was applied
      "partitions": [{"start", "end", "label"}],        # from the model: partitions apply in every run
-     "crashes": [{"agent", "start", "end", "kind", "resume"}]}  # from the agents' crash/restart events and,
-                                                       # for collected runs, liveliness outages; end None: for good
+     "crashes": [{"agent", "start", "end", "kind", "resume"}]}  # from the agents' crash/restart events, the
+                                                       # "died" events of processes that died (kind "died"),
+                                                       # for collected runs liveliness outages; end None: for good
 """
 
 from __future__ import annotations
@@ -45,6 +46,8 @@ def _crashes_from_records(records: Mapping[str, Iterable[Mapping[str, Any]]]) ->
             elif r.get("what") == "restart" and open_ is not None:
                 open_["end"] = float(r["t"])
                 open_ = None
+            elif r.get("what") == "died" and open_ is None:  # the process died: down for good
+                out.append({"agent": agent, "start": float(r["t"]), "end": None, "kind": "died", "resume": None})
     return out
 
 
@@ -135,8 +138,8 @@ def faults_section(meta: Mapping[str, Any], out: Path, *, max_links: int = 12) -
     windows = [f"- partition [{p['start']:g}, {p['end']:g}) s: {p['label']}" for p in info.get("partitions", [])]
     for c in info.get("crashes", []):
         end = "the end (never back)" if c["end"] is None else f"{c['end']:g} s"
-        windows.append(f"- {c['agent']} {'down' if c['kind'] == 'crash' else 'gone (liveliness)'} from "
-                       f"{c['start']:g} s to {end}")
+        how = {"crash": "down", "died": "dead (its process died)"}.get(c["kind"], "gone (liveliness)")
+        windows.append(f"- {c['agent']} {how} from {c['start']:g} s to {end}")
     if windows:
         lines += ["", "Shaded on every time plot (partitions orange; crashes and outages red, restarts green):",
                   "", *windows]

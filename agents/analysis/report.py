@@ -12,8 +12,8 @@ from typing import Any
 
 from ._common import atomic_open, to_jsonable
 
-__all__ = ["figures_section", "health_section", "metrics_section", "parameters_section", "run_section",
-           "summary_table", "write_report"]
+__all__ = ["deaths_section", "figures_section", "health_section", "metrics_section", "parameters_section",
+           "run_section", "summary_table", "write_report"]
 
 _FIGURE_ORDER = ("figure3.png", "figure4.png")
 _TAIL_FIGURES = ("adaptive_gain.png", "errors.png", "tail.png", "paths_xy.png", "graph.png")
@@ -157,6 +157,23 @@ def health_section(metrics: Mapping[str, Any]) -> str | None:
     return "\n".join(lines)
 
 
+def deaths_section(metrics: Mapping[str, Any]) -> str | None:
+    """The ``Processes that died`` section: each agent whose process ended before the run did
+    (``metrics["deaths"]``, :mod:`lftrack.agents.runtime.deaths`), when, and why; ``None`` when none did."""
+    deaths = metrics.get("deaths")
+    if not deaths:
+        return None
+    lines = [f"**Degraded**: {len(deaths)} agent process{'es' * (len(deaths) != 1)} died before the end. The results "
+             "hold what every agent flushed; a dead agent's data ends at its last record (NaN after it, shaded "
+             "like a crash on the figures).", ""]
+    for d in deaths:
+        seen = d.get("seen_lost_t")
+        lines.append(f"- **{d['agent']}** {d['reason']} at t = {float(d['t']):.3f} s (its last record, "
+                     f"{d.get('ticks', 0)} ticks)" + ("" if seen is None else f"; its liveliness token went at "
+                                                      f"t = {float(seen):.3f} s"))
+    return "\n".join(lines)
+
+
 def run_section(metrics: Mapping[str, Any], meta: Mapping[str, Any]) -> str:
     """The ``Run`` section: algorithm, order, followers, dim, tick, method, duration."""
     followers = meta.get("followers") or metrics.get("followers") or []
@@ -196,7 +213,8 @@ def write_report(
 ) -> Path:
     """Write ``out_dir/report.md`` atomically and return its path.
 
-    Sections, each made by its own function: ``Health`` (:func:`health_section`, first: the warnings),
+    Sections, each made by its own function: ``Processes that died`` (:func:`deaths_section`, only when an agent
+    died), ``Health`` (:func:`health_section`, first: the warnings),
     ``Run``, ``Parameters`` (``meta["params"]``, with ``meta["assumed"]`` marking the values the paper leaves
     open: an entry is a note on a param, a value, or ``{"value", "reason"}``), ``Metrics`` (:func:`summary_table`),
     ``Faults`` (distributed runs: :func:`~lftrack.agents.analysis.faults.faults_section`), ``Figures`` (links to
@@ -207,6 +225,7 @@ def write_report(
     out = Path(out_dir)
     title = meta.get("scenario") or meta.get("algorithm") or "run"
     sections: dict[str, str | None] = {
+        "Processes that died": deaths_section(metrics),
         "Health": health_section(metrics),
         "Run": run_section(metrics, meta),
         "Parameters": parameters_section(meta),

@@ -4,19 +4,28 @@ The launcher spawns the agents *before* it opens its own Zenoh session (no fork 
 until every agent's liveliness token is present, hands out ``t0``, shows progress, stops the agents
 (SIGTERM, then SIGKILL for any that hang), merges their telemetry and writes the run directory.
 No router, no configuration: each agent listens on a free loopback port and connects to its neighbours.
+
+Any one process may die. An agent that dies mid-run is marked (:mod:`lftrack.agents.runtime.deaths`) and the
+run directory is written from what every agent flushed, ``degraded`` with the reason. The agents get the
+launcher's pid (:data:`~lftrack.agents.runtime.process.LAUNCHER_PID_ENV`) and stop when it dies, even by
+SIGKILL (:func:`~lftrack.agents.runtime.process.exit_with_launcher`); its ``running`` status is then read as
+``abandoned`` (:func:`lftrack.agents.rundir.read_status`).
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
 import signal
 import time
 from pathlib import Path
 from typing import Any
 
-from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
+from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
+from lftrack.agents.runtime.deaths import mark_deaths, summary
+from lftrack.agents.runtime.process import LAUNCHER_PID_ENV
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.scenarios import Scenario
@@ -46,7 +55,8 @@ async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: li
                                         extra=["--seed", str(seed)] if seed else ()))
     try:
         return await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
-                                                    stderr=asyncio.subprocess.STDOUT, start_new_session=True)
+                                                    stderr=asyncio.subprocess.STDOUT, start_new_session=True,
+                                                    env={**os.environ, LAUNCHER_PID_ENV: str(os.getpid())})
     finally:
         log.close()
 
@@ -111,22 +121,24 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = run or f"run{int(time.time() * 1000) % 10**9}"
-    require_fresh_telemetry(out)
-    with RunDir(out, "run") as rundir:
+    with RunDir(out, "run", fresh=True) as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed)))
-        failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
-        if failed:
-            raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"
-                               + "\n".join(_log_tail(out / "logs" / f"{a}.log") for a in failed))
         records = {a: read_records(out / "agents" / f"{a}.telemetry") for a in scenario.agent_ids
                    if (out / "agents" / f"{a}.telemetry").exists()}
-        missing = sorted(a for a in scenario.agent_ids if not any(r.get("k") == "tick" for r in records.get(a, [])))
-        if missing:
-            raise RuntimeError(f"no telemetry from {missing}; see {out / 'logs'}")
-        extra = {"launcher": {**seen, "speed": speed, "run": run}}
-        return write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
-                                     extra=extra)
+        deaths = mark_deaths(records, seen["exit_codes"], events=seen["events"], duration=duration)
+        ticked = sorted(a for a in scenario.agent_ids if any(r.get("k") == "tick" for r in records.get(a, [])))
+        if not ticked or "leader" not in ticked:
+            raise RuntimeError(f"no telemetry from {sorted(set(scenario.agent_ids) - set(ticked))}"
+                               + (f" ({summary(deaths)})" if deaths else "") + f"; see {out / 'logs'}"
+                               + "".join("\n" + _log_tail(out / "logs" / f"{d['agent']}.log") for d in deaths))
+        extra = {"launcher": {**seen, "speed": speed, "run": run}, "deaths": deaths}
+        metrics = write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
+                                        extra=extra)
+        if deaths:
+            rundir.finish("degraded", f"agent process(es) died: {summary(deaths)}; the results hold what every "
+                          "agent flushed, their data ends there")
+        return metrics
 
 
 def _log_tail(path: Path, lines: int = 8) -> str:
@@ -138,15 +150,20 @@ def _log_tail(path: Path, lines: int = 8) -> str:
 
 
 async def interruptible(main: Any) -> Any:
-    """Run ``main``; SIGINT/SIGTERM cancel it (children are stopped) and surface as KeyboardInterrupt."""
+    """Run ``main``; SIGINT/SIGTERM cancel it (children are stopped) and surface as KeyboardInterrupt.
+
+    The handlers in place before are restored after (asyncio would leave the default ones)."""
     loop = asyncio.get_running_loop()
     task = asyncio.ensure_future(main)
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in before:
         loop.add_signal_handler(sig, task.cancel)
     try:
         return await task
     except asyncio.CancelledError:
         raise KeyboardInterrupt from None
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig, handler in before.items():
             loop.remove_signal_handler(sig)
+            if handler is not None:
+                signal.signal(sig, handler)

@@ -6,14 +6,21 @@ liveliness token, then waits for a coordinator's start message (``t0``, the shar
 counted by reason, logged at most every :data:`START_LOG_INTERVAL_S` and ignored. It stops at the end of
 the run, on SIGINT/SIGTERM, or when the coordinator that started it has been gone for
 :data:`ORPHAN_GRACE_S` (a partition shorter than that is ridden out); its session is always closed.
+
+Started by ``lftrack run`` (:data:`LAUNCHER_PID_ENV` set), an agent also stops when its launcher dies, however:
+:func:`exit_with_launcher` asks Linux for SIGTERM on the death of its parent (``PR_SET_PDEATHSIG``). In a
+container or under a supervisor the variable is unset and the coordinator rule above applies.
 """
 
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import logging
 import math
+import os
 import signal
+import sys
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -32,7 +39,7 @@ from lftrack.transport.faults import FaultyTransport, fault_seed
 from lftrack.transport.keys import control_key, coordinator_key
 from lftrack.transport.wire import StartMessage, decode_start
 
-__all__ = ["AgentOptions", "StartListener", "StartTimeout", "agent_main"]
+__all__ = ["LAUNCHER_PID_ENV", "AgentOptions", "StartListener", "StartTimeout", "agent_main", "exit_with_launcher"]
 
 _log = logging.getLogger("lftrack.agent")
 
@@ -41,6 +48,60 @@ EXIT_STOPPED_EARLY = 3  # SIGINT/SIGTERM or a lost coordinator ended the agent b
 EXIT_DIVERGED = 4  # the agent's estimates became non-finite (an event in its telemetry says when)
 ORPHAN_GRACE_S = 30.0  # wall seconds an agent keeps running after its coordinator disappeared
 START_LOG_INTERVAL_S = 5.0  # wall seconds between two log lines about invalid start messages
+LAUNCHER_PID_ENV = "LFTRACK_LAUNCHER_PID"  # set by lftrack run: the pid of the launcher, the agent's parent
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def exit_with_launcher(environ: dict[str, str] | None = None) -> bool | None:
+    """Have the kernel send SIGTERM to this process when its launcher (:data:`LAUNCHER_PID_ENV`) dies.
+
+    Returns ``None`` when not started by a launcher (or not on Linux), ``True`` once armed, ``False`` when the
+    launcher is gone already (the caller should stop). The signal follows the parent: when the launcher
+    started us through a wrapper process, the wrapper's death is the one that counts; and Linux sends it when
+    the parent's *thread* that spawned us ends, so a launcher spawns agents from a thread that lives as long
+    as the run (``lftrack run``: the main thread).
+    """
+    value = (os.environ if environ is None else environ).get(LAUNCHER_PID_ENV)
+    if not value or not sys.platform.startswith("linux"):
+        return None
+    try:
+        launcher = int(value)
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+            _log.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d): this agent may outlive its launcher",
+                         ctypes.get_errno())
+            return None
+    except (ValueError, OSError, AttributeError) as exc:
+        _log.warning("cannot watch the launcher (%s=%r): %s", LAUNCHER_PID_ENV, value, exc)
+        return None
+    if os.getppid() == launcher:
+        return True
+    try:  # re-parented before prctl took effect, or started through a wrapper
+        os.kill(launcher, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
+def _launcher_gone() -> bool:
+    """Did the launcher that started this agent die? (Re-parented away from it, or it is a zombie, or gone.)"""
+    value = os.environ.get(LAUNCHER_PID_ENV, "")
+    if not value.isdigit():
+        return False
+    if os.getppid() != int(value):
+        return True
+    try:  # its threads may still be exiting: the parent-death signal comes when the thread that forked us ends
+        with open(f"/proc/{value}/stat", encoding="ascii", errors="replace") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X")
+    except (OSError, IndexError):
+        return True
+
+
+def _signal_reason(sig: int) -> str:
+    """``launcher gone`` when the launcher that started this agent died (the parent-death signal), else the name."""
+    return "launcher gone" if _launcher_gone() else signal.Signals(sig).name
 
 
 class StartTimeout(RuntimeError):
@@ -97,8 +158,17 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
         raise ValueError(f"agent id {opts.agent_id!r} is not in scenario {scenario.name}: {scenario.agent_ids}")
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
+    why: list[str] = []  # what stopped the agent early, for its "stopped early" event
+
+    def stop_for(reason: str) -> None:
+        why.append(reason)
+        stop.set()
+
     for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+        loop.add_signal_handler(sig, lambda sig=sig: stop_for(_signal_reason(sig)))
+    if exit_with_launcher() is False:
+        _log.error("%s: the launcher (pid %s) is gone; not starting", opts.agent_id, os.environ[LAUNCHER_PID_ENV])
+        return EXIT_STOPPED_EARLY
     started: asyncio.Future[StartMessage] = loop.create_future()
     on_start = StartListener(opts.agent_id, started)
     transport = ZenohTransport.open(zenoh_options, loop)
@@ -116,7 +186,7 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
             if not alive and coordinator_seen and started.done():
                 _log.warning("%s: the coordinator is gone; stopping in %g s unless it comes back",
                              opts.agent_id, ORPHAN_GRACE_S)
-                orphaned.append(loop.call_later(ORPHAN_GRACE_S, stop.set))
+                orphaned.append(loop.call_later(ORPHAN_GRACE_S, stop_for, "coordinator gone"))
 
         transport.subscribe(control_key(opts.run), on_start)
         transport.watch_tokens(coordinator_key(opts.run), on_coordinator)
@@ -159,7 +229,9 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                 _log.error("%s: diverged (non-finite estimates); stopped at t = %g", opts.agent_id, shell.last_t)
                 return EXIT_DIVERGED
             if stop.is_set():
-                telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early"})
+                telemetry.write({"k": "event", "t": plan.sim_time(SystemClock().wall()), "what": "stopped early",
+                                 "why": why[0] if why else "stop"})
+                _log.warning("%s: stopped early (%s)", opts.agent_id, why[0] if why else "stop")
                 return EXIT_STOPPED_EARLY
         return 0
     finally:

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from lftrack.agents.progress import Progress
-from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
+from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
 from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.results import analyse_run, write_distributed_run
@@ -116,8 +116,7 @@ def run_virtual_to_dir(scenario: Scenario, out: Path, **kw: Any) -> dict[str, An
     speed-up) and ``faults`` (what was injected).
     """
     out = Path(out)
-    require_fresh_telemetry(out)
-    with RunDir(out, "virtual") as rundir:
+    with RunDir(out, "virtual", fresh=True) as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         started = time.perf_counter()  # reporting only: the run itself never reads a clock
         result = simulate_virtual(scenario, **kw)
