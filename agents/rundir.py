@@ -237,11 +237,15 @@ class RunDir:
                 self.set_state(*self.outcome)
             elif issubclass(exc_type, KeyboardInterrupt):
                 self.set_state("interrupted", "stopped by SIGINT/SIGTERM before the results were written")
+            elif isinstance(exc, OSError):  # disk full, folder removed or made read-only during the run
+                self.set_state("failed", f"I/O error while writing {exc.filename or self.path}: "
+                               f"{exc.strerror or exc}" + "".join(f"; {n}" for n in getattr(exc, "__notes__", [])))
+                exc.add_note(f"while writing the run directory {self.path} (status.json: failed)")
             else:
                 self.set_state("failed", f"{exc_type.__name__}: {exc}")
         except OSError as status_error:
             if exc is None:
                 raise
-            exc.add_note(f"{self.path / 'status.json'} could not be updated either: {status_error}")
+            exc.add_note(f"{self.path / 'status.json'} could not be updated either: {status_error.strerror}")
         finally:
             self._lock.release()

@@ -22,7 +22,7 @@ __all__ = ["EXIT_REASONS", "died_event", "exit_reason", "mark_deaths", "summary"
 
 EXIT_REASONS = {1: "crashed (an error, see its log)", 2: "refused its arguments or scenario",
                 3: "stopped early (SIGINT/SIGTERM, or its coordinator was gone)",
-                4: "diverged (non-finite estimates)"}
+                4: "diverged (non-finite estimates)", 5: "could not write its telemetry (disk full or unwritable)"}
 """What an agent's exit code means (:mod:`lftrack.agents.runtime.process`)."""
 
 

@@ -133,8 +133,13 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
                                + (f" ({summary(deaths)})" if deaths else "") + f"; see {out / 'logs'}"
                                + "".join("\n" + _log_tail(out / "logs" / f"{d['agent']}.log") for d in deaths))
         extra = {"launcher": {**seen, "speed": speed, "run": run}, "deaths": deaths}
-        metrics = write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
-                                        extra=extra)
+        try:
+            metrics = write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
+                                            extra=extra)
+        except OSError as exc:  # disk full: say what the agents did too
+            if deaths:
+                exc.add_note(f"agent process(es) died before: {summary(deaths)}")
+            raise
         if deaths:
             rundir.finish("degraded", f"agent process(es) died: {summary(deaths)}; the results hold what every "
                           "agent flushed, their data ends there")

@@ -46,6 +46,7 @@ _log = logging.getLogger("lftrack.agent")
 
 EXIT_STOPPED_EARLY = 3  # SIGINT/SIGTERM or a lost coordinator ended the agent before the run's end
 EXIT_DIVERGED = 4  # the agent's estimates became non-finite (an event in its telemetry says when)
+EXIT_IO = 5  # its telemetry could not be written (disk full, folder unwritable)
 ORPHAN_GRACE_S = 30.0  # wall seconds an agent keeps running after its coordinator disappeared
 START_LOG_INTERVAL_S = 5.0  # wall seconds between two log lines about invalid start messages
 LAUNCHER_PID_ENV = "LFTRACK_LAUNCHER_PID"  # set by lftrack run: the pid of the launcher, the agent's parent
@@ -234,6 +235,9 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                 _log.warning("%s: stopped early (%s)", opts.agent_id, why[0] if why else "stop")
                 return EXIT_STOPPED_EARLY
         return 0
+    except OSError as exc:  # its telemetry cannot be written (disk full, folder gone): the launcher reports it
+        _log.error("%s: cannot write its telemetry in %s: %s; stopping", opts.agent_id, opts.out, exc.strerror or exc)
+        return EXIT_IO
     finally:
         if on_start.rejected:
             _log.warning("%s: ignored %d invalid start message(s) in all, by reason: %s", opts.agent_id,
