@@ -269,10 +269,12 @@ def cmd_collect(args: argparse.Namespace) -> int:
         for gap in gaps:
             print(f"{agent} was gone from t = {gap['lost']:.2f} s for {gap['gap_s']:.2f} s")
     print(f"run directory: {out}")
+    for death in metrics.get("deaths", []):
+        print(f"lftrack collect: degraded: {death['agent']} {death['reason']} at t = {death['t']:.2f} s",
+              file=sys.stderr)
     if not ok:
         print(f"lftrack collect: a follower did not track within {args.require_tracking:g}", file=sys.stderr)
-        return 1
-    return 0
+    return 0 if ok and not metrics.get("deaths") else 1
 
 
 def _bound(text: str) -> float | None:

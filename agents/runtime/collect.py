@@ -11,6 +11,9 @@ after ``t0`` is sent the start message again, so a restarted ``lftrack agent`` (
 resumes on the shared clock with a fresh state. A restarted agent appends a new segment to its telemetry
 file, beginning with its ``start`` event; segments are read separately (a crash may leave a truncated
 record in between) and only those of this run's ``t0`` are kept, so a reused volume does no harm.
+
+An agent whose last segment has no closing ``stats`` record died (or never stopped) before the end: it is
+marked with a ``died`` event (:mod:`lftrack.agents.runtime.deaths`) and the run directory is ``degraded``.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import msgpack
 from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
 from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
+from lftrack.agents.runtime.deaths import died_event, summary
 from lftrack.agents.runtime.launch import interruptible
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.scenarios import Scenario
@@ -240,6 +244,23 @@ def _load_telemetry(folder: Path, agents: list[str], t0: float) -> tuple[dict[st
     return records, summary
 
 
+def _mark_unclean_ends(records: dict[str, list[dict[str, Any]]], segments: Mapping[str, list[dict[str, Any]]],
+                       seen: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """A ``died`` event for every agent whose last segment has no closing stats record (appended to its records)."""
+    deaths = []
+    for agent, segs in segments.items():
+        if segs and not segs[-1]["clean_end"]:
+            lost = [e["t"] for e in seen["events"]
+                    if e["agent"] == agent and e["what"] == "lost" and e["t"] is not None]
+            reason = ("did not stop after the end" if agent in seen.get("not_stopped", [])
+                      else "ended without its closing record (killed or crashed)")
+            event = died_event(agent, records[agent], exit_code=None, reason=reason,
+                               seen_lost_t=lost[-1] if lost else None)
+            records[agent].append(event)
+            deaths.append(event)
+    return deaths
+
+
 def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any) -> tuple[dict[str, Any], bool]:
     """``lftrack collect``: coordinate, merge, write the run directory. Returns the metrics and whether it passed."""
     speed = opts.speed or scenario.runtime.speed
@@ -256,10 +277,13 @@ def collect_to_dir(scenario: Scenario, opts: CollectOptions, zenoh_options: Any)
             (out / "agents").mkdir(exist_ok=True)
             for agent in scenario.agent_ids:
                 shutil.copyfile(Path(opts.telemetry) / f"{agent}.telemetry", out / "agents" / f"{agent}.telemetry")
+        deaths = _mark_unclean_ends(records, segments, seen)
         launcher = {**seen, "speed": speed, "run": opts.run, "outages": _outages(seen["events"], duration),
                     "segments": segments, "message_gaps": _message_gaps(records)}
         metrics = write_distributed_run(rundir, scenario, records, kind="collect", duration=duration, speed=speed,
-                                        extra={"launcher": launcher})
+                                        extra={"launcher": launcher, "deaths": deaths})
+        if deaths:
+            rundir.finish("degraded", f"agent(s) ended before the run did: {summary(deaths)}")
     errors = tracking_errors(metrics)
     metrics["tracking_per_follower"] = errors
     rundir.write_json("tracking.json", {"tail_s": metrics.get("tracking", {}).get("tail_window", TAIL_WINDOW_S),
