@@ -64,6 +64,7 @@ def test_the_lock_is_not_inherited_by_child_processes(tmp_path: Path) -> None:
         child.wait()
 
 
+@pytest.mark.slow
 def test_simulate_refuses_another_kind_of_run_unless_forced(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "real"
     with RunDir(out, "run") as rundir:
@@ -125,6 +126,7 @@ def test_the_progress_bar_does_not_jump_to_100_percent_when_interrupted() -> Non
     assert "100.0%" in stream.getvalue()
 
 
+@pytest.mark.slow
 def test_a_dead_agent_is_named_in_the_report_and_its_gap_is_not_missing_data(tmp_path: Path) -> None:
     scenario = scenarios.load(SCENARIO)
     result = simulate_virtual(scenario, duration=6.0, progress=False)
@@ -147,6 +149,7 @@ def _started(log: Path, label: str) -> bool:
     return log.exists() and label in log.read_text(errors="replace")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("args", "label", "kind"), [
     (["simulate", SCENARIO, "--duration", "600"], "ideal [", "simulate"),
     (["run", SCENARIO, "--virtual", "--duration", "600"], f"virtual {SCENARIO} [", "virtual"),
@@ -172,6 +175,7 @@ def test_sigterm_leaves_interrupted_and_no_full_progress_bar(tmp_path: Path, arg
     assert "100.0%" not in output and "Traceback" not in output
 
 
+@pytest.mark.slow
 def test_two_runs_into_one_folder_one_is_refused_and_nothing_is_mixed(tmp_path: Path) -> None:
     out = tmp_path / "shared"
     args = [sys.executable, "-m", "lftrack", "run", SCENARIO, "--virtual", "--duration", "20", "--out", str(out)]
@@ -188,6 +192,7 @@ def test_two_runs_into_one_folder_one_is_refused_and_nothing_is_mixed(tmp_path: 
         assert sum(r.get("k") == "stats" for r in read_records(path)) == 1, path
 
 
+@pytest.mark.slow
 def test_a_full_disk_fails_simulate_with_exit_1_and_the_reason(tmp_path: Path,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     with tmpfs(tmp_path / "small", "200k") as small:
@@ -210,6 +215,7 @@ def test_a_read_only_folder_is_refused_with_exit_2(tmp_path: Path, capsys: pytes
         assert sorted(p.name for p in ro.iterdir()) == ["existing"] and not any((ro / "existing").iterdir())
 
 
+@pytest.mark.slow
 def test_collect_marks_an_agent_without_a_clean_end_and_says_degraded(tmp_path: Path,
                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     """Telemetry of a virtual run on a shared volume, f2's cut at t = 3 s without its closing stats record."""
