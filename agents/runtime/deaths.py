@@ -64,20 +64,24 @@ def _first_lost(events: Sequence[Mapping[str, Any]], agent: str, duration: float
 
 
 def mark_deaths(records: MutableMapping[str, list[dict[str, Any]]], exit_codes: Mapping[str, int | None],
-                *, events: Sequence[Mapping[str, Any]] = (), duration: float) -> list[dict[str, Any]]:
+                *, events: Sequence[Mapping[str, Any]] = (), duration: float,
+                stopped_after_end: Sequence[str] = ()) -> list[dict[str, Any]]:
     """Append a ``died`` event to the records of every agent whose exit code is not 0; returns those events.
 
     ``events`` are the coordinator's liveliness events (``{"t", "agent", "what"}``), for ``seen_lost_t``.
-    An agent that diverged (exit 4) wrote its own ``diverged`` event: it is reported, not marked twice.
+    ``stopped_after_end``: agents the launcher had to signal after the end; one that had written its closing
+    ``stats`` record (its run was complete, it hung on the way out) did not die. An agent that diverged (exit
+    4) wrote its own ``diverged`` event: it is reported, not marked twice.
     """
     deaths = []
     for agent, code in exit_codes.items():
-        if code == 0:
+        mine = records.get(agent, [])
+        if code == 0 or (agent in stopped_after_end and any(r.get("k") == "stats" for r in mine)
+                         and not any(r.get("what") == "stopped early" for r in mine)):
             continue
-        mine = records.setdefault(agent, [])
         event = died_event(agent, mine, exit_code=code, seen_lost_t=_first_lost(events, agent, duration))
         if not any(r.get("k") == "event" and r.get("what") in ("died", "diverged") for r in mine):
-            mine.append(event)
+            records[agent] = [*mine, event]
         deaths.append(event)
     return deaths
 

@@ -61,10 +61,12 @@ async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: li
         log.close()
 
 
-async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float) -> dict[str, int | None]:
-    """Wait up to ``grace`` s for a clean exit, then SIGTERM, then SIGKILL. Returns exit codes."""
+async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float,
+                    signalled: set[str] | None = None) -> dict[str, int | None]:
+    """Wait up to ``grace`` s for a clean exit, then SIGTERM, then SIGKILL. Returns exit codes; the agents that
+    had to be signalled are added to ``signalled``."""
 
-    async def settle(proc: asyncio.subprocess.Process) -> None:
+    async def settle(agent: str, proc: asyncio.subprocess.Process) -> None:
         try:
             await asyncio.wait_for(proc.wait(), grace)
             return
@@ -72,13 +74,15 @@ async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float) 
             pass
         for sig in (signal.SIGTERM, signal.SIGKILL):
             if proc.returncode is None:
+                if signalled is not None:
+                    signalled.add(agent)
                 proc.send_signal(sig)
                 try:
                     await asyncio.wait_for(proc.wait(), 3.0)
                 except TimeoutError:
                     continue
 
-    await asyncio.gather(*(settle(p) for p in procs.values()))
+    await asyncio.gather(*(settle(a, p) for a, p in procs.items()))
     return {a: p.returncode for a, p in procs.items()}
 
 
@@ -104,10 +108,12 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
             await coordinator.wait_present(presence_timeout, procs)
             presence_s = time.monotonic() - started
             await coordinator.start_and_follow()
-            codes = await _stop_all(procs, grace=10.0)  # agents end by themselves; the coordinator stays up
+            hung: set[str] = set()
+            codes = await _stop_all(procs, grace=10.0, signalled=hung)  # agents end by themselves; we stay up
         finally:
             transport.close()
-        return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0}
+        return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
+                "stopped_after_end": sorted(hung)}
     except BaseException:
         await _stop_all(procs, grace=0.0)
         raise
@@ -126,7 +132,8 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
         seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed)))
         records = {a: read_records(out / "agents" / f"{a}.telemetry") for a in scenario.agent_ids
                    if (out / "agents" / f"{a}.telemetry").exists()}
-        deaths = mark_deaths(records, seen["exit_codes"], events=seen["events"], duration=duration)
+        deaths = mark_deaths(records, seen["exit_codes"], events=seen["events"], duration=duration,
+                             stopped_after_end=seen["stopped_after_end"])
         ticked = sorted(a for a in scenario.agent_ids if any(r.get("k") == "tick" for r in records.get(a, [])))
         if not ticked or "leader" not in ticked:
             raise RuntimeError(f"no telemetry from {sorted(set(scenario.agent_ids) - set(ticked))}"

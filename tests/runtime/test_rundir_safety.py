@@ -243,3 +243,15 @@ def test_collect_marks_an_agent_without_a_clean_end_and_says_degraded(tmp_path: 
     status = json.loads((tmp_path / "run" / "status.json").read_text())
     assert status["state"] == "degraded" and "f2 ended without its closing record" in status["detail"]
     assert "**f2** ended without its closing record" in (tmp_path / "run" / "report.md").read_text()
+
+
+def test_only_agents_that_died_before_their_end_are_marked() -> None:
+    """Exit 0, or signalled by the launcher after its closing stats record (hung on the way out): not a death."""
+    tick, stats = {"k": "tick", "t": 1.0, "v": {}}, {"k": "stats", "t": 9.0}
+    records = {"leader": [tick, stats], "f1": [tick, stats], "f2": [tick], "f3": [tick, {**tick, "t": 2.0}]}
+    codes = {"leader": 0, "f1": -signal.SIGTERM, "f2": -signal.SIGTERM, "f3": 1, "f4": -signal.SIGKILL}
+    deaths = mark_deaths(records, codes, duration=9.0, stopped_after_end=["f1", "f2"])
+    assert [(d["agent"], d["t"], d["reason"]) for d in deaths] == [
+        ("f2", 1.0, "killed by SIGTERM"), ("f3", 2.0, "crashed (an error, see its log)"),
+        ("f4", 0.0, "killed by SIGKILL")]
+    assert records["f3"][-1]["what"] == "died" and records["f1"] == [tick, stats] and records["f4"][0]["ticks"] == 0
