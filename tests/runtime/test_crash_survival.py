@@ -143,3 +143,19 @@ def test_a_full_disk_fails_the_run_with_the_reason_and_no_traceback(tmp_path: Pa
         assert status["state"] == "failed" and "No space left on device" in status["detail"], status
         assert "could not write its telemetry" in status["detail"]  # the agents said why they stopped
         assert agent_pids(out) == []
+
+
+def test_sigterm_of_the_launcher_leaves_interrupted_and_no_agent(tmp_path: Path) -> None:
+    scenario, out = scenarios.load(SCENARIO), tmp_path / "run"
+    proc = lftrack("run", SCENARIO, "--out", str(out), "--speed", "1", "--duration", "600")
+    try:
+        wait_for(lambda: ticking_past(out, scenario.agent_ids, 0.5), "every agent ticking")
+        os.kill(proc.pid, signal.SIGTERM)
+        output, _ = proc.communicate(timeout=LONG)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in output, output
+    status = json.loads((out / "status.json").read_text())
+    assert status["state"] == "interrupted" and "SIGTERM" in status["detail"], status
+    assert agent_pids(out) == []
