@@ -159,7 +159,9 @@ def _run_id(records: Iterable[Mapping[str, Any]]) -> str | None:
 
 
 def replay_run(run_dir: Path, *, agents: Iterable[str] | None = None) -> RunReplay:
-    """Replay every agent (or ``agents``) of the run directory ``run_dir``."""
+    """Replay every agent (or ``agents``) of the run directory ``run_dir``.
+
+    A run still going (or abandoned, or killed) replays as far as its agents flushed their records."""
     run_dir = Path(run_dir)
     folder = run_dir / "agents"
     if not folder.is_dir():

@@ -20,11 +20,11 @@ time, where it is deterministic.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from lftrack.agents.rundir import read_status
 from lftrack.agents.runtime.replay import format_replay, replay_run, run_scenario_of
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.transport.faults import FaultModel
@@ -76,7 +76,7 @@ def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float 
     """Everything wrong with the run directory ``run_dir`` that no CPU load excuses (empty: sound)."""
     run_dir = Path(run_dir)
     problems: list[str] = []
-    status = json.loads((run_dir / "status.json").read_text(encoding="utf-8"))
+    status = read_status(run_dir) or {"state": None, "detail": "no readable status.json"}
     if status.get("state") != state:
         problems.append(f"status is {status.get('state')!r} ({status.get('detail', '')}), expected {state!r}")
     scenario = run_scenario_of(run_dir)
