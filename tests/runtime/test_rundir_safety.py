@@ -24,7 +24,7 @@ from lftrack import scenarios
 from lftrack.agents.cli import main
 from lftrack.agents.progress import Progress
 from lftrack.agents.rundir import RunDir, RunDirInUse, read_status
-from lftrack.agents.runlock import owner_alive, owner_record
+from lftrack.agents.runlock import RunDirError, owner_alive, owner_record
 from lftrack.agents.runtime import collect
 from lftrack.agents.runtime.deaths import exit_reason, mark_deaths
 from lftrack.agents.runtime.results import write_distributed_run
@@ -82,9 +82,13 @@ def test_simulate_refuses_another_kind_of_run_unless_forced(tmp_path: Path, caps
 def test_an_out_that_is_a_file_is_refused_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     file = tmp_path / "file"
     file.write_text("mine")
-    assert main(["simulate", SCENARIO, "--out", str(file), "--duration", "1"]) == 2
-    assert f"cannot use {file} as the run directory: is a file" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exited:  # refused by the flag's own check, before any run directory
+        main(["simulate", SCENARIO, "--out", str(file), "--duration", "1"])
+    assert exited.value.code == 2
+    assert f"{file}' is an existing file, not a folder" in capsys.readouterr().err
     assert file.read_text() == "mine"
+    with pytest.raises(RunDirError, match="is a file"):  # and by the run directory itself, from Python
+        RunDir(file, "simulate")
 
 
 def test_a_running_status_whose_owner_was_killed_reads_abandoned(tmp_path: Path,
@@ -209,9 +213,11 @@ def test_a_read_only_folder_is_refused_with_exit_2(tmp_path: Path, capsys: pytes
                                                    args: list[str]) -> None:
     with tmpfs(tmp_path / "ro", "1m", read_only=True) as ro:
         for out in (ro / "existing", ro / "new"):
-            assert main([*args, "--out", str(out)]) == 2
-            err = capsys.readouterr().err
-            assert f"cannot use {out} as the run directory: Read-only file system" in err
+            with pytest.raises(SystemExit) as exited:  # the flag's own check, before any run directory
+                main([*args, "--out", str(out)])
+            assert exited.value.code == 2 and "is not writable" in capsys.readouterr().err
+            with pytest.raises(RunDirError, match=f"cannot use {out} as the run directory: Read-only file system"):
+                RunDir(out, args[0])  # and the run directory itself, from Python
         assert sorted(p.name for p in ro.iterdir()) == ["existing"] and not any((ro / "existing").iterdir())
 
 
