@@ -157,7 +157,8 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
                 ideal: Mapping[str, np.ndarray] | None = None,
                 ts: Mapping[str, np.ndarray] | None = None, faults: FaultModel | None = None,
                 baseline: Mapping[str, np.ndarray] | None = None,
-                outages: Mapping[str, list[dict[str, Any]]] | None = None) -> RunAnalysis:
+                outages: Mapping[str, list[dict[str, Any]]] | None = None,
+                network: Mapping[str, Any] | None = None) -> RunAnalysis:
     """The one analysis of a distributed run.
 
     Parameters
@@ -172,6 +173,7 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
     faults : the fault model the run applied (default: the scenario's own), for ``meta["faults"]``.
     baseline : the no-observer baseline (:func:`baseline_reference`); pass one to reuse it across runs.
     outages : per agent, liveliness outages ``{"lost", "back"}`` seen by a coordinator (shaded like crashes).
+    network : the network section when the records hold no tick records (the batched engine counts instead).
 
     Returns
     -------
@@ -190,7 +192,8 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
     metrics = compute_metrics(merged, meta)
     metrics["deviation_from_ideal"] = deviation_from_ideal(merged, reference)
     rates = {a: scenario.runtime.rate_of(a) for a in records}
-    metrics["network"] = network_statistics(records, rates, speed or scenario.runtime.speed)
+    metrics["network"] = (dict(network) if network is not None
+                          else network_statistics(records, rates, speed or scenario.runtime.speed))
     metrics["ideal"] = ideal_summary(scenario, reference)
     base = baseline if baseline is not None else baseline_reference(scenario, duration)
     metrics["health"] = assess(merged, metrics, meta, baseline=base)

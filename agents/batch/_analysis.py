@@ -1,0 +1,124 @@
+"""A batched run → what the agent runner's records would give: the merged time series, the network section, and
+the one analysis (:func:`~lftrack.agents.runtime.results.analyse_run`, with ``ts`` and ``network`` given).
+
+The time series is the agents' merge (:func:`~lftrack.agents.runtime.telemetry.merge`: the same resampling, the
+same two-tick hold) of the ticks the engine recorded; :func:`network_of` builds the dict of
+:func:`~lftrack.agents.runtime.results.network_statistics` from the engine's counters instead of one record per
+tick (tests/batch check that both agree on a fault-free run).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from lftrack.agents.batch.engine import BatchRuns
+from lftrack.agents.runtime.results import RunAnalysis, _quantiles, analyse_run, ideal_tick
+from lftrack.agents.runtime.telemetry import _resample
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import FaultModel
+
+__all__ = ["analyse_batched", "network_of", "records_of", "series_of"]
+
+
+def series_of(scenario: Scenario, runs: BatchRuns, b: int, grid: np.ndarray) -> dict[str, np.ndarray]:
+    """Run ``b``'s merged time series on ``grid`` (what ``merge_run`` makes of its records)."""
+    hold = 2.0 * ideal_tick(scenario)
+    t = runs.t[runs.rec]
+    ts: dict[str, np.ndarray] = {"t": grid}
+    for name, y in runs.leader.items():
+        ts[name] = _resample(t, y, grid, hold)
+    for name in sorted(runs.followers):
+        y = runs.followers[name]
+        cols = []
+        for i in range(scenario.graph.n):
+            upto = runs.rec < runs.died[b, i]
+            cols.append(_resample(t[upto], y[upto, b, i], grid, hold))
+        ts[name] = np.stack(cols, axis=1)
+    return ts
+
+
+def _events(scenario: Scenario, runs: BatchRuns, b: int) -> dict[str, list[dict[str, Any]]]:
+    out: dict[str, list[dict[str, Any]]] = {a: [] for a in scenario.agent_ids}
+    for i, fid in enumerate(scenario.graph.ids):
+        k = int(runs.died[b, i])
+        if k < runs.t.size:
+            out[fid].append({"k": "event", "t": float(runs.t[k]), "what": "diverged", "agent": fid,
+                             "detail": f"{fid}: non-finite estimates at t = {runs.t[k]:g}: the run diverged"})
+    return out
+
+
+def records_of(scenario: Scenario, runs: BatchRuns, b: int) -> dict[str, list[dict[str, Any]]]:
+    """The records of run ``b`` without its tick records: events (divergence) only."""
+    return _events(scenario, runs, b)
+
+
+def _ticks(runs: BatchRuns, b: int, i: int | None) -> int:
+    return int(runs.t.size if i is None else min(runs.died[b, i], runs.t.size))
+
+
+def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None = None) -> dict[str, Any]:
+    """``metrics["network"]`` of run ``b`` (the dict :func:`network_statistics` makes from records)."""
+    speed = speed or scenario.runtime.speed
+    ids = scenario.graph.ids
+    events = _events(scenario, runs, b)
+    agents: dict[str, Any] = {}
+    links: dict[str, dict[str, int]] = {}
+    all_ages: list[np.ndarray] = []
+    for idx, agent in enumerate(scenario.agent_ids):
+        i = None if agent == "leader" else idx - 1
+        n = _ticks(runs, b, i)
+        t = runs.t[:n]
+        period = np.diff(t) / speed if t.size > 1 else np.array([])
+        rate = scenario.runtime.rate_of(agent)
+        received: dict[str, int] = {}
+        stale = overwritten = expired = 0
+        ages: list[np.ndarray] = []
+        if i is not None:
+            for kind, box in runs.boxes.items():
+                ls = runs.links[kind]
+                for s, (src, _) in enumerate(ls.names[i]):
+                    if not src:
+                        continue
+                    if box.received[b, i, s]:
+                        received[src] = int(box.received[b, i, s])
+                    stale += int(box.stale[b, i, s])
+                    overwritten += int(box.overwritten[b, i, s])
+                    expired += int(box.expired[b, i, s])
+                    held = runs.ages[kind][:n, b, i, s]
+                    ok = held >= 0
+                    ages.append(t[ok] - runs.t[held[ok]])
+        mine = np.concatenate(ages) if ages else np.array([])
+        all_ages.append(mine)
+        agents[agent] = {
+            "ticks": n, "rate_hz": rate,
+            "tick_period_wall_s": {"nominal": 1.0 / rate / speed, "mean": float(period.mean()) if period.size else None,
+                                   "p95": float(np.percentile(period, 95)) if period.size else None},
+            "late_p95_s": 0.0 if n else None, "missed_ticks": 0, "late_substeps": 0,
+            "on_time_fraction": 1.0 if n else None, "received": received, "rejected": {}, "stale": stale,
+            "overwritten": overwritten, "expired": expired, "message_age_s": _quantiles(mine.tolist()),
+            "events": events[agent]}
+    for kind, box in runs.boxes.items():
+        ls = runs.links[kind]
+        for i, row in enumerate(ls.names):
+            for s, (src, dst) in enumerate(row):
+                if not src:
+                    continue
+                j = None if src == "leader" else ids.index(src)
+                sent = int(runs.sent[b, i, s]) if kind == "followers" else _ticks(runs, b, None)
+                sent = min(sent, _ticks(runs, b, j)) if j is not None else sent
+                rec = int(box.received[b, i, s])
+                if sent or rec:
+                    links[f"{src}->{dst}"] = {"sent": sent, "received": rec, "lost": max(sent - rec, 0)}
+    ages_all = np.concatenate(all_ages) if all_ages else np.array([])
+    return {"agents": agents, "links": dict(sorted(links.items())), "message_age_s": _quantiles(ages_all.tolist())}
+
+
+def analyse_batched(scenario: Scenario, runs: BatchRuns, b: int, model: FaultModel, *, duration: float,
+                    grid: np.ndarray, ideal: dict[str, np.ndarray] | None = None,
+                    baseline: dict[str, np.ndarray] | None = None) -> RunAnalysis:
+    """Run ``b`` analysed exactly as a virtual run is (``kind = "virtual"``)."""
+    return analyse_run(scenario, records_of(scenario, runs, b), duration=duration, kind="virtual", ideal=ideal,
+                       ts=series_of(scenario, runs, b, grid), faults=model, baseline=baseline,
+                       network=network_of(scenario, runs, b))

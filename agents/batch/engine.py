@@ -1,0 +1,251 @@
+"""The batched engine: many virtual runs of one scenario at once, the agents' algebra on ``(B, N, dim)`` arrays.
+
+Every follower of every run ticks on the shared grid ``t_k = k / rate`` and does what
+:meth:`~lftrack.agents.runtime.agent.FollowerCore.tick` does, in the same order and with the same arithmetic:
+
+1. steps over ``t_k - t_{k-1}`` with the previous tick's inputs held (:meth:`Algorithm.advance`: explicit Euler or
+   the algorithm's implicit ``discrete_step``);
+2. takes the copies that arrived (:class:`~lftrack.agents.batch._links.Mailbox`), drops values older than
+   ``runtime.max_age``;
+3. evaluates the leader values in use (``b`` = 0 until the leader is heard; ``rebase`` when ``b`` switches), the
+   neighbour terms ``sum_j a_ij (q_i - q_j)`` over the neighbours heard (summed in the agent's neighbour order),
+   ``observe`` and ``rhs`` of the plug-in, called once on arrays with a leading batch axis;
+4. stops an agent whose ``u`` is not finite (it sends nothing more, its records end), and sends the shared fields
+   to every neighbour through the link faults.
+
+The leader is the real :class:`~lftrack.agents.runtime.agent.LeaderCore` (one for the batch: it hears nobody, so
+faults cannot change it). A message costs one tick at least (the one-tick staleness of real agents).
+
+What cannot be batched (:func:`unbatchable`): tick jitter, clock offsets, crashes, different tick rates, and
+algorithms with ``refresh`` or ``neighbour_view`` (per-sender views): those run on the agent runner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lftrack.agents.batch._links import LinkFaults, LinkSet, Mailbox
+from lftrack.agents.core.algorithm import LEADER_SIGNALS
+from lftrack.agents.core.discrete import Step
+from lftrack.agents.core.params import Params
+from lftrack.agents.runtime.agent import LeaderCore
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import FaultModel
+
+__all__ = ["BatchRuns", "leader_track", "simulate_batch", "ticks_of", "unbatchable"]
+
+
+def unbatchable(scenario: Scenario, models: list[FaultModel] | None = None) -> list[str]:
+    """Why ``scenario`` (with ``models``) cannot run on the batched engine; empty when it can."""
+    why, rt, alg = [], scenario.runtime, scenario.algorithm
+    if len({rt.rate_of(a) for a in scenario.agent_ids}) > 1:
+        why.append("agents tick at different rates")
+    if rt.jitter:
+        why.append("tick jitter")
+    if alg.refresh is not None or alg.neighbour_view:
+        why.append(f"algorithm {alg.name} uses per-sender views (refresh / neighbour_view)")
+    for model in models or [scenario.faults]:
+        if model.crashes:
+            why.append("crashes (and restarts)")
+        if any(model.clock_offsets.values()):
+            why.append("clock offsets")
+    return sorted(set(why))
+
+
+def ticks_of(scenario: Scenario, duration: float) -> np.ndarray:
+    """The tick times ``k / rate`` an agent of the virtual runner ticks at, up to ``duration + half a period``."""
+    rate = scenario.runtime.rate_hz if not scenario.runtime.rates else scenario.runtime.rate_of("leader")
+    k = np.arange(int(math.floor((duration + 0.5 / rate) * rate)) + 2)
+    t = (k + 0.0) / rate
+    return t[t <= duration + 0.5 / rate]
+
+
+def record_ticks(t: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """The ticks the merge onto ``grid`` reads: the tick at a grid point, else the two around it."""
+    idx = np.clip(np.searchsorted(t, grid), 0, t.size - 1)
+    exact = t[idx] == grid
+    need = np.concatenate([idx, np.maximum(idx[~exact] - 1, 0), [0, t.size - 1]])
+    return np.unique(need)
+
+
+@dataclass
+class BatchRuns:
+    """What a batch produced: the recorded signals at the ticks the merge needs, and the network's counts."""
+
+    t: np.ndarray  # (K,) tick times
+    rec: np.ndarray  # (S,) tick indices recorded
+    leader: dict[str, np.ndarray]  # x0, v0, u0: (S, dim)
+    followers: dict[str, np.ndarray]  # recorded signal -> (S, B, N, dim)
+    died: np.ndarray  # (B, N) tick of divergence (K: never)
+    sent: np.ndarray  # (B, N, S_f) follower messages per link; leader ones in leader_sent (B, N)
+    boxes: dict[str, Mailbox]  # "followers", "leader"
+    links: dict[str, LinkSet]
+    ages: dict[str, np.ndarray]  # per mailbox: (K, B, N, S) sender tick held at each tick (-1 none)
+    faults: dict[str, np.ndarray]  # per run: offered, lost, partitioned, duplicated, delayed
+
+
+def follower_links(scenario: Scenario) -> LinkSet:
+    g = scenario.graph
+    ids = g.ids
+    nbrs = [list(g.neighbours(i).items()) for i in range(g.n)]
+    width = max(1, max(len(n) for n in nbrs))
+    valid = np.zeros((g.n, width), dtype=bool)
+    src = np.zeros((g.n, width), dtype=np.int64)
+    weight = np.zeros((g.n, width))
+    names = []
+    for i, row in enumerate(nbrs):
+        names.append(tuple((ids[j], ids[i]) for j, _ in row) + (("", ""),) * (width - len(row)))
+        for s, (j, w) in enumerate(row):
+            valid[i, s], src[i, s], weight[i, s] = True, j, w
+    return LinkSet(tuple(names), valid, src, weight)
+
+
+def leader_links(scenario: Scenario) -> LinkSet:
+    g = scenario.graph
+    valid = (g.b > 0).reshape(-1, 1)
+    names = tuple(((("leader", f),) if valid[i, 0] else (("", ""),)) for i, f in enumerate(g.ids))
+    return LinkSet(names, valid, np.zeros_like(valid, dtype=np.int64), g.b.reshape(-1, 1).astype(float))
+
+
+def leader_track(scenario: Scenario, t: np.ndarray) -> dict[str, np.ndarray]:
+    """What the real :class:`LeaderCore` sends and records at every tick ``t``: ``{field: (K, dim)}``.
+
+    The same for every run of a scenario (the leader hears nobody); compute it once per sweep."""
+    g, alg = scenario.graph, scenario.algorithm
+    core = LeaderCore("batch", scenario.leader, alg.leader_fields, dict(zip(g.ids, g.b, strict=True)),
+                      period=1.0 / scenario.runtime.rate_of("leader"))
+    names = tuple(dict.fromkeys((*alg.leader_fields, "x0", "v0", "u0")))
+    out = {q: np.zeros((t.size, scenario.dim)) for q in names}
+    for k, now in enumerate(t):
+        core.tick(float(now))
+        for q in names:
+            out[q][k] = core.last[q]
+    return out
+
+
+def _batched_params(p: Params) -> Params:
+    tau = np.asarray(p.tau, dtype=float)
+    return p if tau.ndim == 0 else Params(**{**p.__dict__, "tau": tau.reshape(-1, 1)})
+
+
+def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int], *,
+                   duration: float, grid: np.ndarray, leader: dict[str, np.ndarray] | None = None) -> BatchRuns:
+    """Run ``scenario`` once per ``(models[b], seeds[b])``; records the ticks that the merge onto ``grid`` needs.
+
+    Run ``b`` draws its link faults from ``SeedSequence([seeds[b], 12, kind])``: runs with the same seed share their
+    random numbers (common random numbers across the cells of a sweep), whatever else is in the batch."""
+    why = unbatchable(scenario, models)
+    if why:
+        raise ValueError(f"{scenario.name} cannot run on the batched engine ({', '.join(why)}); use the agent runner")
+    alg, g, rt = scenario.algorithm, scenario.graph, scenario.runtime
+    B, N, dim = len(models), g.n, scenario.dim
+    rate = rt.rate_of("leader")
+    t = ticks_of(scenario, duration)
+    K = t.size
+    rec = record_ticks(t, grid)
+    slot_of = np.full(K, -1)
+    slot_of[rec] = np.arange(rec.size)
+    p = _batched_params(scenario.params)
+    implicit = rt.discretization == "implicit"
+    links = {"followers": follower_links(scenario), "leader": leader_links(scenario)}
+    faults = {k: LinkFaults(ls, models, [np.random.SeedSequence([seed, 12, j]) for seed in seeds], rate)
+              for j, (k, ls) in enumerate(links.items())}
+    boxes = {"followers": Mailbox(alg.shared, (B, *links["followers"].valid.shape), dim,
+                                  faults["followers"].max_after + 2),
+             "leader": Mailbox(alg.leader_fields, (B, N, 1), dim, faults["leader"].max_after + 2)}
+    fl, ll = links["followers"], links["leader"]
+    track = leader_track(scenario, t) if leader is None else leader
+    state = {k: np.broadcast_to(v, (B, N, dim)).copy()
+             for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()}
+    recorded = {name: np.full((rec.size, B, N, dim), np.nan) for name in alg.recorded}
+    lead_rec = {name: np.zeros((rec.size, dim)) for name in ("x0", "v0", "u0")}
+    ages = {k: np.full((K, *box.held.shape), -1, dtype=np.int32) for k, box in boxes.items()}
+    counts = {name: np.zeros(B, dtype=np.int64) for name in ("offered", "lost", "partitioned", "duplicated")}
+    alive = np.ones((B, N), dtype=bool)
+    died = np.full((B, N), K)
+    sent = np.zeros((B, *fl.valid.shape), dtype=np.int64)
+    b_full = np.where(ll.valid, ll.weight, 0.0)[None]  # (1, N, 1)
+    w_slots = [fl.weight[None, :, s, None] for s in range(fl.valid.shape[1])]
+    f_valid = np.broadcast_to(fl.valid[None], (B, *fl.valid.shape))
+    l_valid = np.broadcast_to(ll.valid[None], (B, N, 1))
+    zero = np.zeros((B, N, dim))
+    full_degree = np.zeros((B, N, 1))
+    for w in w_slots:
+        full_degree = full_degree + w
+    everybody_alive = True
+    held = None  # (leader, b, nbr, degree, obs, rate) of the previous tick
+    for k in range(K):
+        now = t[k]
+        if held is not None:
+            lead, b_in, nbr, degree, obs, ds = held
+            state = alg.advance(state, obs, nbr, lead, b_in, p, Step(now - t[k - 1], degree), ds=ds,
+                                implicit=implicit)
+        for name, box in boxes.items():
+            box.arrive(k)
+            if rt.max_age is not None:
+                box.expire(k, t, rt.max_age)
+            ages[name][k] = box.held
+        lbox = boxes["leader"]
+        heard_l = lbox.heard[..., 0:1] & ll.valid[None]  # (B, N, 1)
+        lead_new = {q: (np.where(heard_l, lbox.values[q][:, :, 0], 0.0) if q in lbox.values else zero)
+                    for q in LEADER_SIGNALS}
+        b_new = np.where(heard_l, b_full, 0.0)
+        if held is not None and alg.rebase is not None:
+            changed = held[1] != b_new
+            if changed.any():
+                moved = alg.rebase(state, held[0], held[1], lead_new, b_new, p)
+                state = {q: np.where(changed, moved[q], v) for q, v in state.items()}
+        obs = alg.observe(state, lead_new, b_new, p)
+        fbox = boxes["followers"]
+        heard_f = fbox.heard | ~fl.valid[None]  # padding slots count as heard with weight 0
+        everyone = bool(heard_f.all())
+        nbr: dict[str, np.ndarray] = {}
+        degree = full_degree
+        if not everyone:
+            degree = np.zeros((B, N, 1))
+            for s, w in enumerate(w_slots):
+                degree = degree + np.where(heard_f[:, :, s, None], w, 0.0)
+        for q in alg.shared:  # summed over the neighbours heard, in the agent's order (the same rounding)
+            acc = zero
+            for s, w in enumerate(w_slots):
+                term = w * (obs[q] - fbox.values[q][:, :, s])
+                acc = acc + (term if everyone else np.where(heard_f[:, :, s, None], term, 0.0))
+            nbr[q] = acc
+        ds, u = alg.rhs(state, obs, nbr, lead_new, b_new, p)
+        if not np.isfinite(u.sum()):
+            bad = alive & ~np.isfinite(u.sum(axis=-1))
+            died[bad] = k
+            alive &= ~bad
+            everybody_alive = False
+        held = (lead_new, b_new, nbr, degree, obs, ds)
+        if slot_of[k] >= 0:
+            j = slot_of[k]
+            last = {**obs, "u": u}
+            for name in alg.recorded:
+                value = last[name] if name in last else state[name]
+                recorded[name][j] = value if everybody_alive else np.where(alive[..., None], value, np.nan)
+            for name in lead_rec:
+                lead_rec[name][j] = track[name][k]
+        # the messages of this tick
+        sending = f_valid if everybody_alive else alive[:, fl.src] & f_valid
+        sent += sending
+        values = {q: obs[q][:, fl.src] for q in alg.shared}
+        _post(fbox, faults["followers"], k, now, sending, values, counts)
+        lvalues = {q: track[q][k] for q in alg.leader_fields}  # (dim,): broadcast to every link
+        _post(lbox, faults["leader"], k, now, l_valid, lvalues, counts)
+    for box in boxes.values():
+        box.drain(K)
+    return BatchRuns(t, rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
+
+
+def _post(box: Mailbox, lf: LinkFaults, k: int, now: float, sending: np.ndarray, values: dict[str, np.ndarray],
+          counts: dict[str, np.ndarray]) -> None:
+    delivered, after, after2, c = lf.plan(now, sending)
+    for name, n in c.items():
+        counts[name] += n
+    box.post(k, values, delivered, after)
+    if after2 is not None:
+        box.post(k, values, after2 > 0, after2)
