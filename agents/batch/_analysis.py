@@ -40,7 +40,10 @@ def series_of(scenario: Scenario, runs: BatchRuns, b: int, grid: np.ndarray) -> 
 
 
 def _events(scenario: Scenario, runs: BatchRuns, b: int) -> dict[str, list[dict[str, Any]]]:
-    out: dict[str, list[dict[str, Any]]] = {a: [] for a in scenario.agent_ids}
+    duration = float(runs.duration)
+    out: dict[str, list[dict[str, Any]]] = {
+        a: [{"k": "event", "t": 0.0, "what": "start", "agent": a, "duration": duration, "speed": None,
+             "virtual": True, "offset": 0.0}] for a in scenario.agent_ids}
     for i, fid in enumerate(scenario.graph.ids):
         k = int(runs.died[b, i])
         if k < runs.t.size:

@@ -3,7 +3,8 @@
 Links of one kind (follower → follower, or leader → follower) are laid out as ``(B, N, S)``: run ``b``,
 receiver ``i``, slot ``s`` (the ``s``-th sender of ``i``). A :class:`Mailbox` holds the latest value per link
 (``held`` = the sender's tick index, ``-1`` not heard) and a ring of pending deliveries, one entry per
-``(use tick, link)``; :class:`LinkFaults` decides, per tick, which links send and after how many ticks the copy
+``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept and the pair counted as
+``overwritten``, whatever their order of arrival within the tick); :class:`LinkFaults` decides, per tick, which links send and after how many ticks the copy
 is used, with the semantics of :class:`~lftrack.transport.faults.FaultInjector`:
 
 - delay law plus uniform jitter, clipped at 0, then the delivery rule of
@@ -105,6 +106,7 @@ class LinkFaults:
             else fixed
         self.bad = np.zeros(shape, dtype=bool)
         self._rngs = [np.random.default_rng(s) for s in seeds]
+        self.counts = {k: np.zeros(shape, dtype=np.int64) for k in ("offered", "lost", "partitioned", "duplicated")}
         self._block: dict[str, np.ndarray] = {}
         self._normal: np.ndarray | None = None
         self._i = _BLOCK
@@ -126,13 +128,25 @@ class LinkFaults:
         else:
             self.p_loss[at] = f.loss.p
 
+    def _needed(self) -> tuple[str, ...]:
+        names = []
+        if self.random_delay:
+            names += ["delay", "jitter"]
+        if self.lossy:
+            names += ["loss"] + (["chain"] if self.ge.any() else [])
+        if self.dups:
+            names += ["dup", "delay2", "jitter2"]
+        return tuple(names)
+
     def _draws(self) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
         """This tick's uniforms ``(B, N, S)`` per purpose (and normals ``(2, B, N, S)``), from per-run blocks."""
         if self._i >= _BLOCK:
             shape = self.const.shape[1:]
-            blocks = [rng.random((_BLOCK, len(_U), *shape)) for rng in self._rngs]
-            stacked = np.stack(blocks, axis=2)  # (T, U, B, N, S)
-            self._block = {name: stacked[:, j] for j, name in enumerate(_U)}
+            names = self._needed()
+            stacked = np.empty((_BLOCK, len(names), len(self._rngs), *shape))
+            for b, rng in enumerate(self._rngs):  # each run its own stream: independent of the batch's make-up
+                stacked[:, :, b] = rng.random((_BLOCK, len(names), *shape))
+            self._block = {name: stacked[:, j] for j, name in enumerate(names)}
             if (self.family >= 2).any():
                 self._normal = np.stack([rng.standard_normal((_BLOCK, 2, *shape)) for rng in self._rngs], axis=2)
             self._i = 0
@@ -150,19 +164,26 @@ class LinkFaults:
         d = np.maximum(d + self.jitter * (2.0 * jit - 1.0), 0.0)
         return use_after(np.minimum(d, MAX_DELAY_S), self.rate)
 
-    def plan(self, t: float, sending: np.ndarray) -> tuple[np.ndarray, np.ndarray | int, np.ndarray | None,
-                                                           dict[str, np.ndarray]]:
+    def plan(self, t: float, sending: np.ndarray) -> tuple[np.ndarray, np.ndarray | int, np.ndarray | None]:
         """Which of the ``sending`` links ``(B, N, S)`` deliver, after how many ticks, and which send a second copy.
 
-        Returns ``(delivered, after, after2 or None, counts)``; ``after2`` is meaningful where a duplicate leaves.
-        """
-        counts = {"offered": sending.sum(axis=(1, 2))}
+        Returns ``(delivered, after, after2 or None)``; ``after2 > 0`` where a duplicate leaves. Counts what it
+        did in :attr:`counts` (per link: offered, lost, partitioned, duplicated)."""
+        self.counts["offered"] += sending
         if not (self.random_delay or self.lossy or self.dups or self.windows):
-            return sending, self.fixed_after, None, counts
+            return sending, self.fixed_after, None
         u, z = self._draws()
         after = self._delay(u["delay"], u["jitter"], None if z is None else z[0]) if self.random_delay \
             else self.fixed_after
-        lost = np.zeros_like(sending)
+        delivered = sending
+        cut = None
+        for start, end, links in self.windows:
+            if start <= t < end:
+                cut = links if cut is None else cut | links
+        if cut is not None:
+            cut = cut & sending
+            self.counts["partitioned"] += cut
+            delivered = delivered & ~cut
         if self.lossy:
             if self.ge.any():
                 p_gb, p_bg, good, bad_loss = self.ge_p
@@ -171,22 +192,18 @@ class LinkFaults:
                 self.bad = np.where(self.ge & sending, step, self.bad)
             else:
                 p = self.p_loss
-            lost = (u["loss"] < p) & sending
-        cut = np.zeros_like(sending)
-        for start, end, links in self.windows:
-            if start <= t < end:
-                cut |= links
-        cut &= sending
-        delivered = sending & ~cut & ~lost
-        dup = delivered & (u["dup"] < self.p_dup) if self.dups else None
+            lost = (u["loss"] < p) & delivered
+            self.counts["lost"] += lost
+            delivered = delivered & ~lost
         after2 = None
-        if dup is not None:
-            after2 = np.where(dup, self._delay(u["delay2"], u["jitter2"], None if z is None else z[1]), 0)
+        if self.dups:
+            dup = delivered & (u["dup"] < self.p_dup)
+            if dup.any():
+                self.counts["duplicated"] += dup
+                after2 = np.where(dup, self._delay(u["delay2"], u["jitter2"], None if z is None else z[1]), 0)
         if not isinstance(after, int):
             after = np.broadcast_to(after, sending.shape)
-        counts.update(lost=(lost & ~cut).sum(axis=(1, 2)), partitioned=cut.sum(axis=(1, 2)),
-                      duplicated=(np.zeros_like(counts["offered"]) if dup is None else dup.sum(axis=(1, 2))))
-        return delivered, after, (after2 if dup is not None and dup.any() else None), counts
+        return delivered, after, after2
 
 
 class Mailbox:
@@ -202,6 +219,7 @@ class Mailbox:
         self.stale = np.zeros(shape, dtype=np.int64)
         self.overwritten = np.zeros(shape, dtype=np.int64)
         self.expired = np.zeros(shape, dtype=np.int64)
+        self.unused = np.zeros(shape, dtype=bool)  # a value kept since the last tick (cleared by used())
 
     @property
     def heard(self) -> np.ndarray:
@@ -214,6 +232,8 @@ class Mailbox:
         newer = pend > self.held
         if newer.any():
             self.received += newer
+            self.overwritten += newer & self.unused
+            self.unused |= newer
             self.stale += (pend >= 0) & ~newer
             np.copyto(self.held, pend, where=newer)
             for q in self.fields:
@@ -221,6 +241,10 @@ class Mailbox:
         elif (pend >= 0).any():
             self.stale += pend >= 0
         pend.fill(-1)
+
+    def used(self) -> None:
+        """A tick read the mailbox: what it held is no longer unused."""
+        self.unused.fill(False)
 
     def drain(self, k: int) -> None:
         """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs dry)."""

@@ -76,6 +76,7 @@ class BatchRuns:
     """What a batch produced: the recorded signals at the ticks the merge needs, and the network's counts."""
 
     t: np.ndarray  # (K,) tick times
+    duration: float  # simulated s
     rec: np.ndarray  # (S,) tick indices recorded
     leader: dict[str, np.ndarray]  # x0, v0, u0: (S, dim)
     followers: dict[str, np.ndarray]  # recorded signal -> (S, B, N, dim)
@@ -84,7 +85,7 @@ class BatchRuns:
     boxes: dict[str, Mailbox]  # "followers", "leader"
     links: dict[str, LinkSet]
     ages: dict[str, np.ndarray]  # per mailbox: (K, B, N, S) sender tick held at each tick (-1 none)
-    faults: dict[str, np.ndarray]  # per run: offered, lost, partitioned, duplicated, delayed
+    faults: dict[str, np.ndarray]  # per run (B,): offered, lost, partitioned, duplicated
 
 
 def follower_links(scenario: Scenario) -> LinkSet:
@@ -163,7 +164,6 @@ def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int
     recorded = {name: np.full((rec.size, B, N, dim), np.nan) for name in alg.recorded}
     lead_rec = {name: np.zeros((rec.size, dim)) for name in ("x0", "v0", "u0")}
     ages = {k: np.full((K, *box.held.shape), -1, dtype=np.int32) for k, box in boxes.items()}
-    counts = {name: np.zeros(B, dtype=np.int64) for name in ("offered", "lost", "partitioned", "duplicated")}
     alive = np.ones((B, N), dtype=bool)
     died = np.full((B, N), K)
     sent = np.zeros((B, *fl.valid.shape), dtype=np.int64)
@@ -215,6 +215,8 @@ def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int
                 acc = acc + (term if everyone else np.where(heard_f[:, :, s, None], term, 0.0))
             nbr[q] = acc
         ds, u = alg.rhs(state, obs, nbr, lead_new, b_new, p)
+        for box in boxes.values():
+            box.used()
         if not np.isfinite(u.sum()):
             bad = alive & ~np.isfinite(u.sum(axis=-1))
             died[bad] = k
@@ -233,19 +235,19 @@ def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int
         sending = f_valid if everybody_alive else alive[:, fl.src] & f_valid
         sent += sending
         values = {q: obs[q][:, fl.src] for q in alg.shared}
-        _post(fbox, faults["followers"], k, now, sending, values, counts)
+        _post(fbox, faults["followers"], k, now, sending, values)
         lvalues = {q: track[q][k] for q in alg.leader_fields}  # (dim,): broadcast to every link
-        _post(lbox, faults["leader"], k, now, l_valid, lvalues, counts)
+        _post(lbox, faults["leader"], k, now, l_valid, lvalues)
     for box in boxes.values():
         box.drain(K)
-    return BatchRuns(t, rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
+    counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
+              for name in ("offered", "lost", "partitioned", "duplicated")}
+    return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
 
 
-def _post(box: Mailbox, lf: LinkFaults, k: int, now: float, sending: np.ndarray, values: dict[str, np.ndarray],
-          counts: dict[str, np.ndarray]) -> None:
-    delivered, after, after2, c = lf.plan(now, sending)
-    for name, n in c.items():
-        counts[name] += n
+def _post(box: Mailbox, lf: LinkFaults, k: int, now: float, sending: np.ndarray,
+          values: dict[str, np.ndarray]) -> None:
+    delivered, after, after2 = lf.plan(now, sending)
     box.post(k, values, delivered, after)
     if after2 is not None:
         box.post(k, values, after2 > 0, after2)
