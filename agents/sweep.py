@@ -1,8 +1,11 @@
-"""``lftrack sweep``: where does a design break? The delay × loss grid in virtual time, in parallel.
+"""``lftrack sweep``: where does a design break? The delay × loss grid in virtual time, over seeds and variants.
 
 Every cell replaces the scenario's network by one constant delay (s) and one Bernoulli loss probability
-on every link, and runs ``seeds`` virtual runs (seeds ``0 .. seeds-1``) in worker processes (spawn). Each run
-is analysed by :func:`~lftrack.agents.runtime.results.analyse_run`, like every run directory; its row holds:
+on every link, and runs ``seeds`` virtual runs (seeds ``0 .. seeds-1``): on the batched engine
+(:mod:`lftrack.agents.batch`) where it applies (``engine = "auto"``), else on the agent runner, in worker processes
+(spawn). ``variants`` (:mod:`lftrack.agents.sweep_axes`: any scenario value, the algorithm, the tick rate) repeat
+the grid, side by side. Each run is analysed by :func:`~lftrack.agents.runtime.results.analyse_run`, like every run
+directory; its row holds:
 
 - ``tail_error``: steady tracking error, max over followers and the tail window
   (:data:`~lftrack.agents.analysis.metrics.TAIL_WINDOW_S`) of ``|x_i - x0|`` (``metrics["tracking"]["tail_max"]``);
@@ -10,8 +13,9 @@ is analysed by :func:`~lftrack.agents.runtime.results.analyse_run`, like every r
 - ``diverged``: a non-finite state, estimate or message (``RunAnalysis.diverged``; marked, not crashed);
 - ``warnings``: the codes of the run's health warnings (``metrics["health"]``, ``;``-separated, empty when fine).
 
-Cells average over seeds; ``ratio_to_ideal`` divides by the same quantity of the ideal graph run with Euler
-at the agents' tick (computed once, shared by every run). Writes ``sweep.csv`` (one row per run),
+Cells average over seeds, with a 95 % t interval (:mod:`lftrack.agents.analysis.intervals`: ``tail_error_lo`` /
+``tail_error_hi`` …); ``ratio_to_ideal`` divides by the same quantity of the ideal graph run with Euler at the
+agents' tick (computed once per variant, shared by its runs). Writes ``sweep.csv`` (one row per run),
 ``sweep.json`` (grid, cells, runs, ideal) and the heat maps ``heatmap_tail_error.png``,
 ``heatmap_ratio_to_ideal.png``, ``heatmap_d_growth.png`` (diverged cells hatched, cells with warnings marked
 with a red triangle), and ``report.md`` (:mod:`lftrack.agents.sweep_report`).
@@ -22,33 +26,38 @@ from __future__ import annotations
 import csv
 import json
 import math
-import multiprocessing
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lftrack.agents._sweep_runs import choose_engine, empty_row, fault_model, row_of, run_tasks
 from lftrack.agents.analysis.health import baseline_name
+from lftrack.agents.analysis.intervals import LEVEL, mean_interval
 from lftrack.agents.analysis.metrics import TAIL_WINDOW_S, compute_metrics
 from lftrack.agents.progress import Progress
 from lftrack.agents.runtime.results import analyse_run, baseline_reference, ideal_reference, ideal_summary
 from lftrack.agents.runtime.virtual import simulate_virtual
+from lftrack.agents.sweep_axes import Variant
 from lftrack.scenarios import Scenario
-from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
 
 __all__ = ["HEATMAPS", "SweepTable", "run_cell", "sweep"]
 
 HEATMAPS = {"tail_error": f"steady tracking error max|x_i - x0| (last {TAIL_WINDOW_S:g} s)",
             "ratio_to_ideal": "tail error / ideal graph (same tick)",
             "d_growth": f"growth of max d_i (last {TAIL_WINDOW_S:g} s)"}
-_RUN_COLUMNS = ("delay", "loss", "seed", "tail_error", "d_growth", "diverged", "loss_measured", "warnings", "status")
+_RUN_COLUMNS = ("variant", "delay", "loss", "seed", "tail_error", "d_growth", "diverged", "loss_measured", "warnings",
+                "status", "engine")
+_fault_model = fault_model
 
 
 @dataclass(frozen=True)
 class SweepTable:
-    """The result of :func:`sweep`: per-run rows, per-cell means, the ideal reference and the files."""
+    """The result of :func:`sweep`: per-run rows, per-cell means and intervals, the ideal references and the files.
+
+    ``ideal`` and ``baseline`` are the first variant's; ``ideals`` and ``baselines`` hold every variant's by label.
+    """
 
     delays: list[float]
     losses: list[float]
@@ -57,74 +66,82 @@ class SweepTable:
     ideal: dict[str, Any]
     out: Path
     baseline: dict[str, Any] = field(default_factory=dict)  # the no-observer baseline, ideal graph, same tick
+    variants: list[str] = field(default_factory=lambda: [""])
+    ideals: dict[str, dict[str, Any]] = field(default_factory=dict)
+    baselines: dict[str, dict[str, Any]] = field(default_factory=dict)
+    engines: dict[str, str] = field(default_factory=dict)  # per variant: "batch" or "agents (why)"
 
-    def grid(self, metric: str) -> np.ndarray:
-        """``metric`` per cell as an array ``(len(delays), len(losses))`` (NaN where a cell diverged)."""
+    def cell(self, delay: float, loss: float, variant: str | None = None) -> dict[str, Any]:
+        label = self.variants[0] if variant is None else variant
+        return next(c for c in self.cells if c["delay"] == delay and c["loss"] == loss and c["variant"] == label)
+
+    def grid(self, metric: str, variant: str | None = None) -> np.ndarray:
+        """``metric`` per cell of ``variant`` (default the first) as an array ``(len(delays), len(losses))`` (NaN
+        where a cell diverged); ``metric_lo`` / ``metric_hi`` give its interval."""
         out = np.full((len(self.delays), len(self.losses)), np.nan)
-        for cell in self.cells:
-            value = cell[metric]
-            out[self.delays.index(cell["delay"]), self.losses.index(cell["loss"])] = np.nan if value is None else value
+        for i, d in enumerate(self.delays):
+            for j, p in enumerate(self.losses):
+                value = self.cell(d, p, variant).get(metric)
+                out[i, j] = np.nan if value is None else value
         return out
-
-
-def _fault_model(delay: float, loss: float) -> FaultModel:
-    return FaultModel(default=LinkFaults(delay=Constant(delay), loss=Bernoulli(loss)))
 
 
 def run_cell(scenario: Scenario, delay: float, loss: float, seed: int, duration: float,
              ideal: dict[str, np.ndarray] | None = None,
              baseline: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
-    """One virtual run of the grid (in a worker process); never raises for a diverging run.
+    """One virtual run of the grid on the agent runner (in a worker process); never raises for a diverging run.
 
     ``ideal`` is the ideal run of the same tick (:func:`ideal_reference`), ``baseline`` the no-observer baseline
     (:func:`baseline_reference`); each is computed here when not given.
     """
-    row: dict[str, Any] = {"delay": delay, "loss": loss, "seed": seed, "tail_error": None, "d_growth": None,
-                           "diverged": False, "loss_measured": None, "warnings": "", "status": "ok"}
+    row = empty_row(delay, loss, seed)
     try:
-        result = simulate_virtual(scenario, seed=seed, duration=duration, faults=_fault_model(delay, loss),
+        result = simulate_virtual(scenario, seed=seed, duration=duration, faults=fault_model(delay, loss),
                                   progress=False)
     except Exception as exc:  # a worker reports, the sweep goes on
         return {**row, "diverged": True, "status": f"error: {type(exc).__name__}: {exc}"}
     stats = result.fault_statistics
-    row["loss_measured"] = stats.lost / stats.offered if stats.offered else None
     with np.errstate(all="ignore"):  # |x_i - x0| may overflow: then the run is marked diverged
         if ideal is None:
             ideal = ideal_reference(scenario, duration)
         analysis = analyse_run(scenario, result.records, duration=duration, kind="virtual", ideal=ideal,
                                faults=result.model, baseline=baseline)
-    row["warnings"] = ";".join(w["code"] for w in analysis.metrics["health"]["warnings"])
-    row["warning_messages"] = [w["message"] for w in analysis.metrics["health"]["warnings"]]
-    if analysis.diverged:
-        row.update(diverged=True, status="diverged (non-finite values)")
-        return row
-    metrics = analysis.metrics
-    row["tail_error"] = metrics["tracking"]["tail_max"]
-    if "d" in metrics:
-        row["d_growth"] = max(metrics["d"]["growth_last_tail"])
-    return row
+    return row_of(row, analysis, stats.offered, stats.lost)
 
 
 def _mean(values: list[Any]) -> float | None:
-    good = [v for v in values if v is not None and math.isfinite(v)]
-    return float(np.mean(good)) if good and len(good) == len(values) else None
+    return mean_interval(values).mean
 
 
-def _cells(runs: list[dict[str, Any]], delays: list[float], losses: list[float],
-           ideal: dict[str, Any]) -> list[dict[str, Any]]:
+def _with_interval(cell: dict[str, Any], name: str, values: list[Any], scale: float | None = 1.0) -> None:
+    iv = mean_interval(values)
+    ok = scale is not None and iv.mean is not None
+
+    def scaled(v: float | None) -> float | None:
+        return None if v is None or not ok else v * scale  # type: ignore[operator]
+
+    cell[name], cell[f"{name}_lo"], cell[f"{name}_hi"] = scaled(iv.mean), scaled(iv.lo), scaled(iv.hi)
+
+
+def _cells(runs: list[dict[str, Any]], delays: list[float], losses: list[float], ideals: dict[str, dict[str, Any]],
+           variants: list[str]) -> list[dict[str, Any]]:
     cells = []
-    for d in delays:
-        for p in losses:
-            mine = [r for r in runs if r["delay"] == d and r["loss"] == p]
-            tail = _mean([r["tail_error"] for r in mine])
-            ratio = None if tail is None or not ideal["tail_error"] else tail / ideal["tail_error"]
-            d_growth = _mean([r["d_growth"] for r in mine])
-            cells.append({"delay": d, "loss": p, "seeds": len(mine), "tail_error": tail, "ratio_to_ideal": ratio,
-                          "d_growth": d_growth,
-                          "diverged": sum(bool(r["diverged"]) for r in mine),
-                          "warnings": sum(bool(r.get("warnings")) for r in mine),
-                          "warning_codes": sorted({c for r in mine for c in (r.get("warnings") or "").split(";") if c}),
-                          "loss_measured": _mean([r["loss_measured"] for r in mine])})
+    for v in variants:
+        ideal = ideals[v]
+        for d in delays:
+            for p in losses:
+                mine = [r for r in runs if r["delay"] == d and r["loss"] == p and r.get("variant", "") == v]
+                cell: dict[str, Any] = {"variant": v, "delay": d, "loss": p, "seeds": len(mine)}
+                tails = [r["tail_error"] for r in mine]
+                _with_interval(cell, "tail_error", tails)
+                _with_interval(cell, "ratio_to_ideal", tails, 1.0 / ideal["tail_error"] if ideal["tail_error"]
+                               else None)
+                _with_interval(cell, "d_growth", [r["d_growth"] for r in mine])
+                cell.update(diverged=sum(bool(r["diverged"]) for r in mine),
+                            warnings=sum(bool(r.get("warnings")) for r in mine),
+                            warning_codes=sorted({c for r in mine for c in (r.get("warnings") or "").split(";") if c}),
+                            loss_measured=_mean([r["loss_measured"] for r in mine]))
+                cells.append(cell)
     return cells
 
 
@@ -149,38 +166,42 @@ def _baseline(scenario: Scenario, ts: dict[str, np.ndarray] | None) -> dict[str,
 
 
 def sweep(scenario: Scenario, delays: list[float], losses: list[float], *, seeds: int = 1, jobs: int = 1,
-          out: Path, duration: float | None = None) -> SweepTable:
-    """Run the ``delays × losses`` grid (``seeds`` runs per cell, ``jobs`` processes); write the files to ``out``."""
+          out: Path, duration: float | None = None, engine: str = "auto",
+          variants: list[Variant] | None = None) -> SweepTable:
+    """Run the ``delays × losses`` grid (``seeds`` runs per cell, ``jobs`` processes) for ``scenario``, or for each
+    of ``variants`` side by side; write the files to ``out``. ``engine``: ``"auto"`` (batched where it applies),
+    ``"batch"`` or ``"agents"``."""
     if seeds < 1 or jobs < 1:
         raise ValueError(f"seeds and jobs must be >= 1, got seeds={seeds}, jobs={jobs}")
     if not delays or not losses:
         raise ValueError("give at least one delay and one loss probability")
-    _fault_model(max(delays), max(losses))  # refuses a bad grid before any work is done
+    fault_model(max(delays), max(losses))  # refuses a bad grid before any work is done
     delays, losses = [float(d) for d in delays], [float(p) for p in losses]
+    variants = variants or [Variant("", scenario)]
+    labels = [v.label for v in variants]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"two sweep variants share a label: {labels}")
+    chosen = {v.label: choose_engine(v.scenario, engine) for v in variants}
     duration = float(duration or scenario.duration)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    with np.errstate(all="ignore"):
-        ideal_ts = ideal_reference(scenario, duration)
-        baseline_ts = baseline_reference(scenario, duration)
-    ideal = _ideal(scenario, ideal_ts)
     tasks = [(d, p, s) for d in delays for p in losses for s in range(seeds)]
     runs: list[dict[str, Any]] = []
-    with Progress(len(tasks), f"sweep {scenario.name}") as bar:
-        if jobs == 1:
-            for d, p, s in tasks:
-                runs.append(run_cell(scenario, d, p, s, duration, ideal_ts, baseline_ts))
-                bar.update(len(runs))
-        else:
-            with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = [pool.submit(run_cell, scenario, d, p, s, duration, ideal_ts, baseline_ts)
-                           for d, p, s in tasks]
-                for future in as_completed(futures):
-                    runs.append(future.result())
-                    bar.update(len(runs))
-    runs.sort(key=lambda r: (delays.index(r["delay"]), losses.index(r["loss"]), r["seed"]))
-    table = SweepTable(delays, losses, runs, _cells(runs, delays, losses, ideal), ideal, out,
-                       _baseline(scenario, baseline_ts))
+    ideals, baselines = {}, {}
+    with Progress(len(tasks) * len(variants), f"sweep {scenario.name}") as bar:
+        for v in variants:
+            with np.errstate(all="ignore"):
+                ideal_ts = ideal_reference(v.scenario, duration)
+                baseline_ts = baseline_reference(v.scenario, duration)
+            ideals[v.label], baselines[v.label] = _ideal(v.scenario, ideal_ts), _baseline(v.scenario, baseline_ts)
+            done = len(runs)
+            rows = run_tasks(v.scenario, tasks, engine=chosen[v.label][0], jobs=jobs, duration=duration,
+                             ideal=ideal_ts, baseline=baseline_ts, progress=lambda n, done=done: bar.update(done + n))
+            runs += [{**r, "variant": v.label} for r in rows]
+    runs.sort(key=lambda r: (labels.index(r["variant"]), delays.index(r["delay"]), losses.index(r["loss"]), r["seed"]))
+    engines = {label: e if e == "batch" else f"agents ({why})" for label, (e, why) in chosen.items()}
+    table = SweepTable(delays, losses, runs, _cells(runs, delays, losses, ideals, labels), ideals[labels[0]], out,
+                       baselines[labels[0]], labels, ideals, baselines, engines)
     _write(table, scenario, duration, seeds)
     return table
 
@@ -197,62 +218,20 @@ def _finite(value: Any) -> Any:
 
 
 def _write(table: SweepTable, scenario: Scenario, duration: float, seeds: int) -> None:
+    from lftrack.agents._sweep_heatmap import draw_heatmaps
+    from lftrack.agents.sweep_report import write_sweep_report
+
     with open(table.out / "sweep.csv", "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=_RUN_COLUMNS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(table.runs)
     summary = {"scenario": scenario.name, "duration": duration, "seeds": seeds, "tail_window": TAIL_WINDOW_S,
+               "interval": {"level": LEVEL, "kind": "student t over seeds"},
                "rate_hz": {a: scenario.runtime.rate_of(a) for a in scenario.agent_ids}, "delays": table.delays,
-               "losses": table.losses, "ideal": table.ideal, "baseline": table.baseline, "cells": table.cells,
+               "losses": table.losses, "variants": table.variants, "engines": table.engines, "ideal": table.ideal,
+               "baseline": table.baseline, "ideals": table.ideals, "baselines": table.baselines, "cells": table.cells,
                "runs": table.runs}
     (table.out / "sweep.json").write_text(json.dumps(_finite(summary), indent=2, allow_nan=False, default=str) + "\n")
     for metric, title in HEATMAPS.items():
-        heatmap(table.grid(metric), table.delays, table.losses, table.out / f"heatmap_{metric}.png",
-                title=f"{scenario.name}: {title}",
-                diverged=[[c["diverged"] > 0 for c in table.cells if c["delay"] == d] for d in table.delays],
-                warned=[[c["warnings"] > 0 for c in table.cells if c["delay"] == d] for d in table.delays])
-    from lftrack.agents.sweep_report import write_sweep_report
-
+        draw_heatmaps(table, metric, table.out / f"heatmap_{metric}.png", title=f"{scenario.name}: {title}")
     write_sweep_report(table, scenario, duration=duration, seeds=seeds)
-
-
-def heatmap(values: np.ndarray, delays: list[float], losses: list[float], path: Path, *, title: str,
-            diverged: list[list[bool]], warned: list[list[bool]] | None = None) -> Path:
-    """One annotated heat map: rows are delays, columns loss probabilities; diverged cells hatched grey, cells
-    whose runs have health warnings marked with a red triangle in the corner."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(1.2 * len(losses) + 2.5, 0.8 * len(delays) + 1.8))
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    masked = np.ma.masked_invalid(values)
-    ax.set_facecolor("0.8")
-    image = ax.imshow(masked, cmap="viridis", aspect="auto", origin="lower")
-    fig.colorbar(image, ax=ax)
-    low, high = (float(masked.min()), float(masked.max())) if masked.count() else (0.0, 0.0)
-    for i, j in np.ndindex(*values.shape):
-        if diverged[i][j]:
-            ax.add_patch(_hatch(i, j))
-            ax.text(j, i, "diverged", ha="center", va="center", fontsize=8, color="black")
-        elif np.isfinite(values[i, j]):
-            dark = high > low and (values[i, j] - low) / (high - low) < 0.5  # viridis is dark at the bottom
-            ax.text(j, i, f"{values[i, j]:.3g}", ha="center", va="center", fontsize=8,
-                    color="white" if dark else "black")
-        if warned is not None and warned[i][j]:
-            ax.plot(j + 0.36, i + 0.3, marker="^", color="red", markeredgecolor="white", ms=8, ls="none")
-    ax.set_xticks(range(len(losses)), [f"{p:g}" for p in losses])
-    ax.set_yticks(range(len(delays)), [f"{d:g}" for d in delays])
-    ax.set_xlabel("loss probability (Bernoulli, every link)")
-    ax.set_ylabel("delay, s (constant, every link)")
-    marked = warned is not None and any(any(row) for row in warned)
-    ax.set_title(title + ("\n(red triangle: health warnings, see report.md)" if marked else ""), fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    return path
-
-
-def _hatch(i: int, j: int) -> Any:
-    from matplotlib.patches import Rectangle
-
-    return Rectangle((j - 0.5, i - 0.5), 1, 1, facecolor="0.8", hatch="//", edgecolor="0.4")

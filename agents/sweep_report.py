@@ -1,4 +1,5 @@
-"""The ``report.md`` of a sweep folder: health, the grid, the parameters, the table, the heat maps, the worst cells."""
+"""The ``report.md`` of a sweep folder: health, the grid, the parameters, the tables (mean and 95 % interval over
+seeds, one per variant), the variants side by side, the heat maps, the worst cells."""
 
 from __future__ import annotations
 
@@ -24,6 +25,12 @@ def _num(v: Any) -> str:
     return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3g}"
 
 
+def _iv(c: dict[str, Any], metric: str) -> str:
+    """``mean [lo, hi]`` (the mean alone with one seed)."""
+    lo, hi = c.get(f"{metric}_lo"), c.get(f"{metric}_hi")
+    return _num(c.get(metric)) + ("" if lo is None or hi is None else f" [{_num(lo)}, {_num(hi)}]")
+
+
 def _health(table: SweepTable) -> list[str]:
     cells = table.cells
     warned = [c for c in cells if c["warnings"]]
@@ -39,19 +46,20 @@ def _health(table: SweepTable) -> list[str]:
         lines.append("")
         for code, n in by_code.most_common():
             r, msg = example.get(code, ({}, ""))
-            where = f" (e.g. delay {r.get('delay'):g} s, loss {r.get('loss'):g}: {msg})" if msg else ""
+            variant = f"{r['variant']}, " if r.get("variant") else ""
+            where = f" (e.g. {variant}delay {r.get('delay'):g} s, loss {r.get('loss'):g}: {msg})" if msg else ""
             lines.append(f"- **{code}** in {n} cell{'s' * (n != 1)}{where}")
     return lines
 
 
-def _grid_table(table: SweepTable) -> list[str]:
+def _grid_table(table: SweepTable, variant: str) -> list[str]:
     head = "| delay \\ loss | " + " | ".join(f"{p:g}" for p in table.losses) + " |"
     lines = [head, "| --- |" + " --- |" * len(table.losses)]
     for d in table.delays:
         row = []
         for p in table.losses:
-            c = next(c for c in table.cells if c["delay"] == d and c["loss"] == p)
-            text = "diverged" if c["diverged"] else _num(c["tail_error"])
+            c = table.cell(d, p, variant)
+            text = f"diverged ({c['diverged']} of {c['seeds']})" if c["diverged"] else _iv(c, "tail_error")
             row.append(text + (" !" if c["warnings"] else ""))
         lines.append(f"| {d:g} s | " + " | ".join(row) + " |")
     return lines
@@ -63,11 +71,33 @@ def _worst(table: SweepTable) -> list[str]:
         return (c["diverged"] > 0, -math.inf if tail is None else tail)
 
     worst = sorted(table.cells, key=badness, reverse=True)[:WORST]
-    lines = ["| delay [s] | loss | tail error | / ideal | d growth | diverged | warnings |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
-    lines += [f"| {c['delay']:g} | {c['loss']:g} | {_num(c['tail_error'])} | {_num(c['ratio_to_ideal'])} | "
-              f"{_num(c['d_growth'])} | {c['diverged']} of {c['seeds']} | {', '.join(c['warning_codes']) or '-'} |"
+    several = len(table.variants) > 1
+    lines = [("| variant " if several else "") + "| delay [s] | loss | tail error | / ideal | d growth | diverged | "
+             "warnings |", ("| --- " if several else "") + "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [(f"| {c['variant']} " if several else "") +
+              f"| {c['delay']:g} | {c['loss']:g} | {_iv(c, 'tail_error')} | {_iv(c, 'ratio_to_ideal')} | "
+              f"{_iv(c, 'd_growth')} | {c['diverged']} of {c['seeds']} | {', '.join(c['warning_codes']) or '-'} |"
               for c in worst]
+    return lines
+
+
+def _side_by_side(table: SweepTable) -> list[str]:
+    """Every cell, one column per variant: the tail error's mean and interval."""
+    lines = ["| delay [s] | loss | " + " | ".join(table.variants) + " |",
+             "| --- | --- |" + " --- |" * len(table.variants)]
+    for d in table.delays:
+        for p in table.losses:
+            texts = []
+            for v in table.variants:
+                c = table.cell(d, p, v)
+                texts.append(f"diverged ({c['diverged']} of {c['seeds']})" if c["diverged"] else _iv(c, "tail_error"))
+            lines.append(f"| {d:g} | {p:g} | " + " | ".join(texts) + " |")
+    lines += ["", "Reference per variant (ideal graph, same tick; no-observer baseline; engine):", ""]
+    for v in table.variants:
+        ideal, base = table.ideals.get(v, {}), table.baselines.get(v, {})
+        lines.append(f"- **{v}**: ideal {_num(ideal.get('tail_error'))}, baseline "
+                     f"{_num(base.get('tail_error')) if base.get('algorithm') else 'n/a'}, engine "
+                     f"{table.engines.get(v, '?')}")
     return lines
 
 
@@ -79,10 +109,13 @@ def write_sweep_report(table: SweepTable, scenario: Scenario, *, duration: float
              "## Grid", "",
              f"- **delays** (constant, every directed link): {', '.join(f'{d:g}' for d in table.delays)} s",
              f"- **losses** (Bernoulli, every directed link): {', '.join(f'{p:g}' for p in table.losses)}",
-             f"- **seeds per cell**: {seeds} (cells average over them); **duration**: {duration:g} s; "
+             f"- **seeds per cell**: {seeds} (cells: mean over them and, with 2 seeds or more, its 95 % Student t "
+             f"interval in brackets); **duration**: {duration:g} s; "
              f"**tail window**: last {TAIL_WINDOW_S:g} s (the whole run if shorter)",
              f"- **algorithm**: {scenario.algorithm.name}; **followers**: {scenario.graph.n}; "
-             f"**agent rate**: {', '.join(f'{r:g}' for r in rates)} Hz; virtual time",
+             f"**agent rate**: {', '.join(f'{r:g}' for r in rates)} Hz; virtual time, engine "
+             f"{'; '.join(sorted(set(table.engines.values()))) or 'agents'}",
+             *([f"- **variants** (side by side): {'; '.join(table.variants)}"] if len(table.variants) > 1 else []),
              f"- **ideal graph, same tick** (Euler, dt = {ideal.get('dt', math.nan):g} s): tail error "
              f"{_num(ideal.get('tail_error'))}, d growth {_num(ideal.get('d_growth'))}"
              + (" (diverged)" if ideal.get("diverged") else ""),
@@ -92,8 +125,13 @@ def write_sweep_report(table: SweepTable, scenario: Scenario, *, duration: float
              "", "## Parameters", "",
              parameters_section({"params": scenario.params.to_dict(), "assumed": scenario.assumed}), "",
              "## Steady tracking error", "",
-             "max over followers of |x_i - x0| over the tail window, mean over seeds (! = warnings):", "",
-             *_grid_table(table), "", "## Heat maps", ""]
+             "max over followers of |x_i - x0| over the tail window, mean over seeds [95 % interval] (! = warnings):",
+             ""]
+    for v in table.variants:
+        lines += ([f"### {v}", ""] if len(table.variants) > 1 else []) + [*_grid_table(table, v), ""]
+    if len(table.variants) > 1:
+        lines += ["## Variants side by side", "", *_side_by_side(table), ""]
+    lines += ["## Heat maps", ""]
     for png in ("heatmap_tail_error.png", "heatmap_ratio_to_ideal.png", "heatmap_d_growth.png"):
         if (table.out / png).is_file():
             lines += [f"![{Path(png).stem}]({png})", ""]
