@@ -96,7 +96,20 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "run")
-    if args.virtual:
+    if args.engine == "batch" and not args.virtual:
+        print("lftrack run: --engine batch needs --virtual (real agents are processes)", file=sys.stderr)
+        return 2
+    why: list[str] = []
+    if args.virtual and args.engine == "batch":
+        from lftrack.agents.batch import run_batch_to_dir, unbatchable
+
+        why = unbatchable(scenario)
+        if why:
+            print(f"lftrack run: the batched engine cannot run {scenario.name} ({', '.join(why)}); "
+                  "falling back to the agent runner", file=sys.stderr)
+    if args.virtual and args.engine == "batch" and not why:
+        metrics = run_batch_to_dir(scenario, out, seed=args.seed, duration=args.duration)
+    elif args.virtual:
         from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
         metrics = run_virtual_to_dir(scenario, out, seed=args.seed, duration=args.duration)
@@ -137,44 +150,51 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
     from lftrack.agents.rundir import default_out_dir
     from lftrack.agents.sweep import sweep
+    from lftrack.agents.sweep_axes import variants
 
-    scenario = _with_overrides(scenarios.load(args.scenario), args)
-    out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
-    table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
-    grid = table.grid("tail_error")
-    warned = {(c["delay"], c["loss"]) for c in table.cells if c["warnings"]}
-    print(f"steady tracking error max|x_i - x0| over the last {TAIL_WINDOW_S:g} s (rows: delay s, columns: loss)")
-    print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
-    for d, row in zip(table.delays, grid, strict=True):
-        print(f"{d:>12g} " + "".join(f"{v:>8.3f}{'!' if (d, p) in warned else ' '}"
-                                     for p, v in zip(table.losses, row, strict=True)))
-    if warned:
-        print(f"!: {len(warned)} cell(s) with health warnings (see report.md)")
-    print(f"ideal graph, same tick: {table.ideal.get('tail_error', float('nan')):.3f}")
-    print(f"sweep directory: {out}")
+    scenario = scenarios.load(args.scenario)
+    algorithms = [a for a in (args.algorithm or "").split(",") if a.strip()]
+    grid_variants = variants(scenario, params=args.param or [], algorithms=algorithms, rates=args.rate or [])
+    name = scenario.name + (f"-{algorithms[0]}" if len(algorithms) == 1 else "")
+    out = Path(args.out) if args.out else default_out_dir(name, "sweep")
+    try:
+        table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out,
+                      duration=args.duration, engine=args.engine, variants=grid_variants)
+    except ValueError as exc:
+        print(f"lftrack sweep: {exc}", file=sys.stderr)
+        return 2
+    print(f"steady tracking error max|x_i - x0| over the last {TAIL_WINDOW_S:g} s (rows: delay s, columns: loss), "
+          f"mean over {args.seeds} seed(s)")
+    for label in table.variants:
+        grid = table.grid("tail_error", label)
+        warned = {(c["delay"], c["loss"]) for c in table.cells if c["warnings"] and c["variant"] == label}
+        if label:
+            print(f"[{label}] engine {table.engines[label]}")
+        print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
+        for d, row in zip(table.delays, grid, strict=True):
+            print(f"{d:>12g} " + "".join(f"{v:>8.3f}{'!' if (d, p) in warned else ' '}"
+                                         for p, v in zip(table.losses, row, strict=True)))
+        if warned:
+            print(f"!: {len(warned)} cell(s) with health warnings (see report.md)")
+        print(f"ideal graph, same tick: {table.ideals[label].get('tail_error') or float('nan'):.3f}")
+    print(f"sweep directory: {out} (report.md: 95% intervals)")
     return 0
 
 
-def _with_overrides(scenario: Any, args: argparse.Namespace) -> Any:
-    """``--algorithm`` and ``--rate`` of ``sweep``: the same scenario with another algorithm or tick rate."""
-    import dataclasses
+def _param(text: str) -> tuple[str, list[Any]]:
+    from lftrack.agents.sweep_axes import parse_param
 
-    from lftrack.agents.core.algorithms import AlgorithmError, get_algorithm
-    from lftrack.scenarios import ScenarioError
+    try:
+        return parse_param(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
-    if args.algorithm:
-        try:
-            algorithm = get_algorithm(args.algorithm)
-        except AlgorithmError as exc:
-            raise ScenarioError(scenario.source, "--algorithm", str(exc)) from None
-        if algorithm.order != scenario.algorithm.order:
-            raise ScenarioError(scenario.source, "--algorithm", f"{algorithm.name} is of order {algorithm.order}, "
-                                f"the scenario's plant of order {scenario.algorithm.order}")
-        scenario = dataclasses.replace(scenario, algorithm=algorithm, name=f"{scenario.name}-{algorithm.name}")
-    if args.rate:
-        scenario = dataclasses.replace(scenario, runtime=dataclasses.replace(scenario.runtime, rate_hz=args.rate,
-                                                                             rates={}))
-    return scenario
+
+def _rates(text: str) -> list[float]:
+    values = _floats(text)
+    if any(v <= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"tick rates must be > 0 Hz, got {text!r}")
+    return values
 
 
 def _floats(text: str) -> list[float]:
@@ -306,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
     p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
+    p.add_argument("--engine", choices=("agents", "batch"), default="agents",
+                   help="with --virtual: the agent runner (default; real cores, codec, bus) or the batched engine "
+                        "(same algebra on arrays, faster; falls back where it cannot batch)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
@@ -331,8 +354,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=1, help="parallel worker processes (default: 1)")
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", help="sweep directory (default: runs/<scenario>-sweep-<time>)")
-    p.add_argument("--algorithm", help="run the scenario with this algorithm instead (same order), e.g. leader-relay")
-    p.add_argument("--rate", type=_positive, help="every agent's tick rate, Hz (default: the scenario's)")
+    p.add_argument("--algorithm", help="algorithm(s) instead of the scenario's (same order), comma list: side by side, "
+                                       "e.g. first-order,first-order-simplified")
+    p.add_argument("--rate", type=_rates, help="every agent's tick rate(s), Hz, comma list (default: the scenario's)")
+    p.add_argument("--param", type=_param, action="append",
+                   help="sweep a scenario value too, KEY=V1,V2,... (repeatable), e.g. params.c=0.25,0.5,1")
+    p.add_argument("--engine", choices=("auto", "batch", "agents"), default="auto",
+                   help="auto (default): the batched engine where it applies, else the agent runner")
     p.set_defaults(handler=cmd_sweep)
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")
