@@ -141,6 +141,12 @@ def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int
     why = unbatchable(scenario, models)
     if why:
         raise ValueError(f"{scenario.name} cannot run on the batched engine ({', '.join(why)}); use the agent runner")
+    with np.errstate(all="ignore"):  # a diverging run overflows: its agents stop, as in the agent runner
+        return _simulate(scenario, models, seeds, duration, grid, leader)
+
+
+def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], duration: float, grid: np.ndarray,
+              leader: dict[str, np.ndarray] | None) -> BatchRuns:
     alg, g, rt = scenario.algorithm, scenario.graph, scenario.runtime
     B, N, dim = len(models), g.n, scenario.dim
     rate = rt.rate_of("leader")

@@ -1,0 +1,160 @@
+"""The batched engine against the agent runner: the same recorded states where nothing is random, the same
+distribution over seeds where something is."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from lftrack import scenarios
+from lftrack.agents.batch import analyse_runs, simulate_batch, unbatchable
+from lftrack.agents.batch._analysis import network_of, series_of
+from lftrack.agents.runtime.results import merge_run, network_statistics
+from lftrack.agents.runtime.virtual import simulate_virtual, summarize
+from lftrack.scenarios import Scenario
+from lftrack.transport.faults import (
+    Bernoulli,
+    Constant,
+    Crash,
+    FaultModel,
+    GilbertElliott,
+    LinkFaults,
+    LinkRule,
+    Partition,
+    Uniform,
+)
+
+pytestmark = pytest.mark.timeout(300)
+DURATION = 6.0
+
+
+def _load(name: str, **runtime: object) -> Scenario:
+    sc = scenarios.load(name)
+    return dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, **runtime), faults=FaultModel.none())
+
+
+def _both(sc: Scenario, model: FaultModel, duration: float = DURATION):
+    grid = merge_run(sc, {}, duration)["t"]
+    runs = simulate_batch(sc, [model], [0], duration=duration, grid=grid)
+    agents = simulate_virtual(sc, seed=0, duration=duration, faults=model, progress=False)
+    return runs, agents, grid
+
+
+CASES = {
+    "first order, fault-free": ("paper-first-order", {}, FaultModel()),
+    "first order, 20 ms": ("paper-first-order", {}, FaultModel(default=LinkFaults(delay=Constant(0.02)))),
+    "first order, implicit, 50 ms": ("paper-first-order", {"discretization": "implicit"},
+                                     FaultModel(default=LinkFaults(delay=Constant(0.05)))),
+    "second order, fault-free": ("paper-second-order", {}, FaultModel()),
+    "second order, 30 ms, leader link 0.1 s": (
+        "paper-second-order", {}, FaultModel(default=LinkFaults(delay=Constant(0.03)),
+                                             links=(LinkRule(src="leader", delay=Constant(0.1)),))),
+    "simplified, partition + max_age": (
+        "simplified-first-order", {"max_age": 0.3},
+        FaultModel(default=LinkFaults(delay=Constant(0.01)),
+                   partitions=(Partition(1.0, 2.5, links=(("leader", "f1"), ("f2", "f3"))),))),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_recorded_states_are_those_of_the_agent_runner(case: str) -> None:
+    name, runtime, model = CASES[case]
+    sc = _load(name, **runtime)
+    runs, agents, grid = _both(sc, model)
+    ts_batch, ts_agents = series_of(sc, runs, 0, grid), merge_run(sc, agents.records, DURATION)
+    assert sorted(ts_batch) == sorted(ts_agents)
+    for key, ref in ts_agents.items():
+        assert ts_batch[key].shape == ref.shape, key
+        assert np.array_equal(np.isnan(ts_batch[key]), np.isnan(ref)), key
+        np.testing.assert_allclose(ts_batch[key], ref, rtol=0, atol=1e-9, equal_nan=True, err_msg=key)
+    assert np.ptp(ts_agents["x"][:, :, 0]) > 1.0  # the runs move: an all-zero comparison would pass trivially
+    net_agents = network_statistics(agents.records, {a: sc.runtime.rate_of(a) for a in sc.agent_ids},
+                                    sc.runtime.speed)
+    net_batch = network_of(sc, runs, 0)
+    assert net_batch["links"] == net_agents["links"]
+    assert net_batch["message_age_s"] == net_agents["message_age_s"]
+    for agent, a in net_agents["agents"].items():
+        b = net_batch["agents"][agent]
+        for key in ("ticks", "received", "stale", "overwritten", "expired", "message_age_s", "on_time_fraction"):
+            assert b[key] == a[key], (agent, key)
+
+
+def test_the_metrics_are_those_of_the_agent_runner() -> None:
+    sc = _load("paper-first-order")
+    model = FaultModel(default=LinkFaults(delay=Constant(0.05)))
+    rows = analyse_runs(sc, [model], [0], lambda i, analysis, counts: analysis.metrics, duration=8.0)
+    agents = simulate_virtual(sc, seed=0, duration=8.0, faults=model, progress=False)
+    _, reference = summarize(sc, agents.records, duration=8.0, faults=model)
+    for path in (("tracking", "tail_max"), ("deviation_from_ideal", "x", "rms"), ("d", "growth_last_tail")):
+        a, b = reference, rows[0]
+        for key in path:
+            a, b = a[key], b[key]
+        np.testing.assert_allclose(b, a, rtol=0, atol=1e-9, err_msg=str(path))
+    assert [w["code"] for w in rows[0]["health"]["warnings"]] == [w["code"] for w in reference["health"]["warnings"]]
+
+
+def test_a_diverging_run_is_marked_diverged_by_both() -> None:
+    base = _load("baseline-first-order", rate_hz=100.0)
+    sc = dataclasses.replace(base, params=dataclasses.replace(base.params, k1=80.0))
+    runs, agents, grid = _both(sc, FaultModel(), duration=12.0)
+    died = {fid: float(runs.t[k]) for fid, k in zip(sc.graph.ids, runs.died[0], strict=True) if k < runs.t.size}
+    events = {a: r["t"] for a, recs in agents.records.items() for r in recs if r.get("what") == "diverged"}
+    assert died and died == events
+
+
+def _metric_over_seeds(sc: Scenario, model: FaultModel, seeds: int, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per seed, on each engine: the rms deviation of x from the ideal graph (moves with every lost message)."""
+    def metric(m: dict) -> float:
+        return m["deviation_from_ideal"]["x"]["rms"]
+
+    batch = analyse_runs(sc, [model] * seeds, list(range(seeds)), lambda i, a, c: metric(a.metrics),
+                         duration=duration)
+    agents = []
+    for seed in range(seeds):
+        run = simulate_virtual(sc, seed=seed, duration=duration, faults=model, progress=False)
+        agents.append(metric(summarize(sc, run.records, duration=duration, faults=model)[1]))
+    return np.array(batch), np.array(agents)
+
+
+def _same_mean(a: np.ndarray, b: np.ndarray) -> None:
+    """Welch's test at 1 %: the engines' means over seeds agree (the seeds draw different numbers in each)."""
+    assert np.std(a) > 0 and np.std(b) > 0  # the faults really are random
+    result = stats.ttest_ind(a, b, equal_var=False)
+    assert result.pvalue > 0.01, (a.mean(), b.mean(), result)
+    assert stats.ks_2samp(a, b).pvalue > 0.01
+
+
+def test_random_loss_and_delay_have_the_distribution_of_the_agent_runner() -> None:
+    sc = _load("paper-first-order", rate_hz=100.0)
+    model = FaultModel(default=LinkFaults(delay=Uniform(0.0, 0.06), loss=Bernoulli(0.4)))
+    batch, agents = _metric_over_seeds(sc, model, seeds=20, duration=5.0)
+    _same_mean(batch, agents)
+
+
+@pytest.mark.slow
+def test_bursts_duplicates_and_jitter_have_the_distribution_of_the_agent_runner() -> None:
+    sc = _load("paper-first-order", rate_hz=100.0)
+    model = FaultModel(default=LinkFaults(delay=Constant(0.02), jitter=0.015, duplicate=0.3,
+                                          loss=GilbertElliott(p_gb=0.05, p_bg=0.3, loss_good=0.02, loss_bad=0.9)))
+    batch, agents = _metric_over_seeds(sc, model, seeds=20, duration=5.0)
+    _same_mean(batch, agents)
+
+
+def test_what_cannot_be_batched_is_named() -> None:
+    sc = _load("paper-first-order")
+    assert unbatchable(sc) == []
+    assert unbatchable(dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, jitter=0.1))) == ["tick jitter"]
+    assert unbatchable(sc, [FaultModel(crashes=(Crash("f2", 1.0, 2.0),))]) == ["crashes (and restarts)"]
+    assert unbatchable(sc, [FaultModel(clock_offsets={"f1": 0.01})]) == ["clock offsets"]
+    rates = dataclasses.replace(sc.runtime, rates={"leader": 100.0})
+    assert unbatchable(dataclasses.replace(sc, runtime=rates)) == ["agents tick at different rates"]
+    relay = scenarios.load("paper-first-order")
+    from lftrack.agents.sweep_axes import with_algorithm
+
+    assert "per-sender views" in unbatchable(with_algorithm(relay, "leader-relay"))[0]
+    with pytest.raises(ValueError, match="tick jitter.*agent runner"):
+        simulate_batch(dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, jitter=0.1)), [FaultModel()],
+                       [0], duration=1.0, grid=np.arange(0, 1.0, 0.01))
