@@ -3,9 +3,10 @@
 Links of one kind (follower → follower, or leader → follower) are laid out as ``(B, N, S)``: run ``b``,
 receiver ``i``, slot ``s`` (the ``s``-th sender of ``i``). A :class:`Mailbox` holds the latest value per link
 (``held`` = the sender's tick index, ``-1`` not heard) and a ring of pending deliveries, one entry per
-``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept and the pair counted as
-``overwritten``, whatever their order of arrival within the tick); :class:`LinkFaults` decides, per tick, which links send and after how many ticks the copy
-is used, with the semantics of :class:`~lftrack.transport.faults.FaultInjector`:
+``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept and the pair counted
+as ``overwritten``, whatever their order of arrival within the tick); :class:`LinkDraws` decides, per tick,
+which links send and after how many ticks the copy is used, with the semantics of
+:class:`~lftrack.transport.faults.FaultInjector`:
 
 - delay law plus uniform jitter, clipped at 0, then the delivery rule of
   :data:`~lftrack.transport.faults.DELIVERY_LEAD`: a copy sent at tick ``k`` with delay ``D`` is used at tick
@@ -37,7 +38,7 @@ from lftrack.transport.faults import (
     Uniform,
 )
 
-__all__ = ["MAX_DELAY_S", "LinkFaults", "LinkSet", "Mailbox", "use_after"]
+__all__ = ["MAX_DELAY_S", "LinkDraws", "LinkSet", "Mailbox", "use_after"]
 
 MAX_DELAY_S = 60.0  # cap of the unbounded delay laws (normal, lognormal), simulated s
 _BLOCK = 256  # ticks of random numbers drawn per run at once
@@ -68,7 +69,7 @@ class LinkSet:
     weight: np.ndarray  # (N, S) float: a_ij (b_i for the leader)
 
 
-class LinkFaults:
+class LinkDraws:
     """The fault parameters of ``links`` for each run's model, and the per-tick draws."""
 
     def __init__(self, links: LinkSet, models: list[FaultModel], seeds: list[np.random.SeedSequence],
@@ -219,37 +220,40 @@ class Mailbox:
         self.stale = np.zeros(shape, dtype=np.int64)
         self.overwritten = np.zeros(shape, dtype=np.int64)
         self.expired = np.zeros(shape, dtype=np.int64)
-        self.unused = np.zeros(shape, dtype=bool)  # a value kept since the last tick (cleared by used())
+        self.ordered = False  # copies arrive in send order (no random delay, no duplicates): none is stale
 
     @property
     def heard(self) -> np.ndarray:
         return self.held >= 0
 
     def arrive(self, k: int) -> None:
-        """Deliver the copies used at tick ``k``: kept where newer than the value held."""
+        """Deliver the copies used at tick ``k``: kept where newer than the value held.
+
+        Copies used at a tick arrive after the previous tick read the mailbox, so none is overwritten before use
+        during the run (only the ones drained after the last tick); with in-order links (:attr:`ordered`) none is
+        stale either, and those counts are skipped."""
         slot = k % self.ring
         pend = self.pending[slot]
         newer = pend > self.held
+        if not self.ordered:
+            self.stale += (pend >= 0) & ~newer
         if newer.any():
             self.received += newer
-            self.overwritten += newer & self.unused
-            self.unused |= newer
-            self.stale += (pend >= 0) & ~newer
             np.copyto(self.held, pend, where=newer)
             for q in self.fields:
                 np.copyto(self.values[q], self.pending_values[q][slot], where=newer[..., None])
-        elif (pend >= 0).any():
-            self.stale += pend >= 0
         pend.fill(-1)
 
-    def used(self) -> None:
-        """A tick read the mailbox: what it held is no longer unused."""
-        self.unused.fill(False)
-
     def drain(self, k: int) -> None:
-        """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs dry)."""
+        """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs
+        dry); a copy replacing one no tick used counts as ``overwritten``."""
+        unused = np.zeros(self.held.shape, dtype=bool)
         for j in range(k, k + self.ring):
+            before = self.received.copy()
             self.arrive(j)
+            newer = self.received > before
+            self.overwritten += newer & unused
+            unused |= newer
 
     def expire(self, k: int, t: np.ndarray, max_age: float) -> None:
         """Drop values older than ``max_age`` (``runtime.max_age``): not heard until a newer copy arrives."""

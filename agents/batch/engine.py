@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lftrack.agents.batch._links import LinkFaults, LinkSet, Mailbox
+from lftrack.agents.batch._links import LinkDraws, LinkSet, Mailbox
 from lftrack.agents.core.algorithm import LEADER_SIGNALS
 from lftrack.agents.core.discrete import Step
 from lftrack.agents.core.params import Params
@@ -58,7 +58,7 @@ def unbatchable(scenario: Scenario, models: list[FaultModel] | None = None) -> l
 def ticks_of(scenario: Scenario, duration: float) -> np.ndarray:
     """The tick times ``k / rate`` an agent of the virtual runner ticks at, up to ``duration + half a period``."""
     rate = scenario.runtime.rate_hz if not scenario.runtime.rates else scenario.runtime.rate_of("leader")
-    k = np.arange(int(math.floor((duration + 0.5 / rate) * rate)) + 2)
+    k = np.arange(math.floor((duration + 0.5 / rate) * rate) + 2)
     t = (k + 0.0) / rate
     return t[t <= duration + 0.5 / rate]
 
@@ -158,18 +158,20 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     p = _batched_params(scenario.params)
     implicit = rt.discretization == "implicit"
     links = {"followers": follower_links(scenario), "leader": leader_links(scenario)}
-    faults = {k: LinkFaults(ls, models, [np.random.SeedSequence([seed, 12, j]) for seed in seeds], rate)
+    faults = {k: LinkDraws(ls, models, [np.random.SeedSequence([seed, 12, j]) for seed in seeds], rate)
               for j, (k, ls) in enumerate(links.items())}
     boxes = {"followers": Mailbox(alg.shared, (B, *links["followers"].valid.shape), dim,
                                   faults["followers"].max_after + 2),
              "leader": Mailbox(alg.leader_fields, (B, N, 1), dim, faults["leader"].max_after + 2)}
+    for name, box in boxes.items():
+        box.ordered = not (faults[name].random_delay or faults[name].dups)
     fl, ll = links["followers"], links["leader"]
     track = leader_track(scenario, t) if leader is None else leader
     state = {k: np.broadcast_to(v, (B, N, dim)).copy()
              for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()}
-    recorded = {name: np.full((rec.size, B, N, dim), np.nan) for name in alg.recorded}
+    recorded = {name: np.empty((rec.size, B, N, dim)) for name in alg.recorded}  # every row is written
     lead_rec = {name: np.zeros((rec.size, dim)) for name in ("x0", "v0", "u0")}
-    ages = {k: np.full((K, *box.held.shape), -1, dtype=np.int32) for k, box in boxes.items()}
+    ages = {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()}  # written every tick
     alive = np.ones((B, N), dtype=bool)
     died = np.full((B, N), K)
     sent = np.zeros((B, *fl.valid.shape), dtype=np.int64)
@@ -221,8 +223,6 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
                 acc = acc + (term if everyone else np.where(heard_f[:, :, s, None], term, 0.0))
             nbr[q] = acc
         ds, u = alg.rhs(state, obs, nbr, lead_new, b_new, p)
-        for box in boxes.values():
-            box.used()
         if not np.isfinite(u.sum()):
             bad = alive & ~np.isfinite(u.sum(axis=-1))
             died[bad] = k
@@ -251,7 +251,7 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
 
 
-def _post(box: Mailbox, lf: LinkFaults, k: int, now: float, sending: np.ndarray,
+def _post(box: Mailbox, lf: LinkDraws, k: int, now: float, sending: np.ndarray,
           values: dict[str, np.ndarray]) -> None:
     delivered, after, after2 = lf.plan(now, sending)
     box.post(k, values, delivered, after)

@@ -45,7 +45,8 @@ def chunk_size(scenario: Scenario, duration: float) -> int:
 
 
 def analyse_runs(scenario: Scenario, models: list[FaultModel], seeds: list[int],
-                 on_run: Callable[[int, RunAnalysis, dict[str, int]], T], *, duration: float, ideal: dict[str, np.ndarray] | None = None,
+                 on_run: Callable[[int, RunAnalysis, dict[str, int]], T], *, duration: float,
+                 ideal: dict[str, np.ndarray] | None = None,
                  baseline: dict[str, np.ndarray] | None = None, chunk: int | None = None,
                  progress: Callable[[int], None] | None = None) -> list[T]:
     """``on_run(index, analysis, counts)`` for every run ``(models[i], seeds[i])``; returns what it returned, in

@@ -99,7 +99,7 @@ def test_the_metrics_are_those_of_the_agent_runner() -> None:
 def test_a_diverging_run_is_marked_diverged_by_both() -> None:
     base = _load("baseline-first-order", rate_hz=100.0)
     sc = dataclasses.replace(base, params=dataclasses.replace(base.params, k1=80.0))
-    runs, agents, grid = _both(sc, FaultModel(), duration=12.0)
+    runs, agents, _ = _both(sc, FaultModel(), duration=12.0)
     died = {fid: float(runs.t[k]) for fid, k in zip(sc.graph.ids, runs.died[0], strict=True) if k < runs.t.size}
     events = {a: r["t"] for a, recs in agents.records.items() for r in recs if r.get("what") == "diverged"}
     assert died and died == events
@@ -155,6 +155,6 @@ def test_what_cannot_be_batched_is_named() -> None:
     from lftrack.agents.sweep_axes import with_algorithm
 
     assert "per-sender views" in unbatchable(with_algorithm(relay, "leader-relay"))[0]
-    with pytest.raises(ValueError, match="tick jitter.*agent runner"):
+    with pytest.raises(ValueError, match=r"tick jitter.*agent runner"):
         simulate_batch(dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, jitter=0.1)), [FaultModel()],
                        [0], duration=1.0, grid=np.arange(0, 1.0, 0.01))
