@@ -12,8 +12,9 @@ Measures, on the paper's first-order scenario at 200 Hz (every agent), in this o
 4. ``lftrack sweep`` of ``5 delays x 5 losses x 10 seeds`` with ``--jobs 2`` (batched engine, analysis, heat maps,
    report), and what the agent runner would take for the same runs at the speed measured in 1 (extrapolated).
 
-Every speed is also given as a ratio to the agent runner of step 1, and the load average is printed before and
-after: the machine may be shared, absolute times then inflate, ratios much less.
+Every speed is given in CPU time (this process and the sweep's worker processes: what a shared machine inflates
+least) and in wall time, each also as a ratio to the agent runner of step 1 measured the same way; the load average
+is printed before and after.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import argparse
 import dataclasses
 import os
 import platform
+import resource
 import sys
 import tempfile
 import time
@@ -44,10 +46,17 @@ def _load() -> str:
     return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
 
+def _cpu() -> float:
+    """CPU seconds of this process and its finished children (the sweep's workers)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _timed(fn):  # type: ignore[no-untyped-def]
-    start = time.perf_counter()
+    """``(wall s, cpu s, result)``: CPU time is what a shared machine inflates least."""
+    wall, cpu = time.perf_counter(), _cpu()
     out = fn()
-    return time.perf_counter() - start, out
+    return time.perf_counter() - wall, _cpu() - cpu, out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,35 +76,41 @@ def main(argv: list[str] | None = None) -> int:
     grid = merge_run(sc, {}, T)["t"]
     print(f"environment: python {platform.python_version()}, numpy {np.__version__}, {platform.platform()}, "
           f"{os.cpu_count()} cpus; load average (1/5/15 min) at start {_load()}", file=sys.stderr)
-    rows: list[tuple[str, float, float]] = []  # what, simulated s, wall s
+    rows: list[tuple[str, float, float, float]] = []  # what, simulated s, wall s, cpu s
 
-    wall, _ = _timed(lambda: simulate_virtual(sc, seed=0, duration=T, progress=False))
-    rows.append(("agent runner, 1 run", T, wall))
-    agent_speed = T / wall
-    wall, _ = _timed(lambda: simulate_batch(sc, [FaultModel()], [0], duration=T, grid=grid))
-    rows.append(("batched engine, 1 run (engine)", T, wall))
-    wall, _ = _timed(lambda: analyse_runs(sc, [FaultModel()], [0], lambda i, a, c: None, duration=T))
-    rows.append(("batched engine, 1 run (+ analysis, ideal and baseline references)", T, wall))
+    def measure(what: str, sim: float, fn) -> object:  # type: ignore[no-untyped-def]
+        wall, cpu, out = _timed(fn)
+        rows.append((what, sim, wall, cpu))
+        print(f"{what}: wall {wall:.2f} s, cpu {cpu:.2f} s, load {_load()}", file=sys.stderr)
+        return out
+
+    measure("agent runner, 1 run", T, lambda: simulate_virtual(sc, seed=0, duration=T, progress=False))
+    measure("batched engine, 1 run (engine)", T,
+            lambda: simulate_batch(sc, [FaultModel()], [0], duration=T, grid=grid))
+    measure("batched engine, 1 run (+ analysis, ideal and baseline references)", T,
+            lambda: analyse_runs(sc, [FaultModel()], [0], lambda i, a, c: None, duration=T))
     lossy = FaultModel(default=LinkFaults(delay=Constant(0.02), loss=Bernoulli(0.1)))
     seeds = list(range(args.seeds))
-    wall, _ = _timed(lambda: simulate_batch(sc, [lossy] * len(seeds), seeds, duration=T, grid=grid))
-    rows.append((f"batched engine, {len(seeds)} seeds, 20 ms + 10 % loss (engine)", T * len(seeds), wall))
-    wall, _ = _timed(lambda: analyse_runs(sc, [lossy] * len(seeds), seeds, lambda i, a, c: None, duration=T))
-    rows.append((f"batched engine, {len(seeds)} seeds (+ analysis of every run)", T * len(seeds), wall))
+    measure(f"batched engine, {len(seeds)} seeds, 20 ms + 10 % loss (engine)", T * len(seeds),
+            lambda: simulate_batch(sc, [lossy] * len(seeds), seeds, duration=T, grid=grid))
+    measure(f"batched engine, {len(seeds)} seeds (+ analysis of every run)", T * len(seeds),
+            lambda: analyse_runs(sc, [lossy] * len(seeds), seeds, lambda i, a, c: None, duration=T))
     n_runs = len(delays) * len(losses) * sweep_seeds
     with tempfile.TemporaryDirectory() as tmp:
-        wall, table = _timed(lambda: sweep(sc, delays, losses, seeds=sweep_seeds, jobs=2, out=Path(tmp), duration=T))
-    engines = sorted(set(table.engines.values()))
-    rows.append((f"lftrack sweep {len(delays)}x{len(losses)}x{sweep_seeds} = {n_runs} runs, --jobs 2 "
-                 f"(engine {', '.join(engines)}; files and heat maps)", T * n_runs, wall))
-
+        table = measure(f"lftrack sweep {len(delays)}x{len(losses)}x{sweep_seeds} = {n_runs} runs, --jobs 2 "
+                        "(batched engine, analysis, files, heat maps)", T * n_runs,
+                        lambda: sweep(sc, delays, losses, seeds=sweep_seeds, jobs=2, out=Path(tmp), duration=T))
+    assert set(table.engines.values()) == {"batch"}  # type: ignore[attr-defined]
+    _, _, agent_wall, agent_cpu = rows[0]
     print(f"\npaper-first-order, every agent at 200 Hz, {T:g} s per run; load average at the end {_load()}\n")
-    print("| what | simulated s | wall s | sim s / wall s | vs agent runner |")
-    print("|---|---|---|---|---|")
-    for what, sim, w in rows:
-        print(f"| {what} | {sim:g} | {w:.2f} | {sim / w:.1f} | {sim / w / agent_speed:.1f}x |")
-    est = n_runs * T / agent_speed / 2
-    print(f"\nthe same sweep on the agent runner, extrapolated from row 1 on 2 processes: ~{est:.0f} s "
+    print("| what | simulated s | CPU s | sim s / CPU s | vs agent runner (CPU) | wall s | sim s / wall s | "
+          "vs agent runner (wall) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for what, sim, wall, cpu in rows:
+        print(f"| {what} | {sim:g} | {cpu:.2f} | {sim / cpu:.1f} | {sim / cpu / (T / agent_cpu):.1f}x | {wall:.2f} | "
+              f"{sim / wall:.1f} | {sim / wall / (T / agent_wall):.1f}x |")
+    est = n_runs * agent_wall / 2
+    print(f"\nthe same sweep on the agent runner, extrapolated from row 1 on 2 processes: ~{est:.0f} s wall "
           f"({est / rows[-1][2]:.1f}x the batched sweep)")
     return 0
 
