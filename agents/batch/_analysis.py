@@ -14,12 +14,20 @@ from typing import Any
 import numpy as np
 
 from lftrack.agents.batch.engine import BatchRuns
-from lftrack.agents.runtime.results import RunAnalysis, _quantiles, analyse_run, ideal_tick
+from lftrack.agents.runtime.results import RunAnalysis, analyse_run, ideal_tick
 from lftrack.agents.runtime.telemetry import _resample
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import FaultModel
 
 __all__ = ["analyse_batched", "network_of", "records_of", "series_of"]
+
+
+def _quantiles(values: np.ndarray) -> dict[str, float | None]:
+    """:func:`lftrack.agents.runtime.results._quantiles` on an array (no list of Python floats in between)."""
+    if values.size == 0:
+        return {"p50": None, "p95": None, "max": None, "samples": 0}
+    p50, p95 = np.percentile(values, [50, 95])
+    return {"p50": float(p50), "p95": float(p95), "max": float(values.max()), "samples": int(values.size)}
 
 
 def series_of(scenario: Scenario, runs: BatchRuns, b: int, grid: np.ndarray) -> dict[str, np.ndarray]:
@@ -100,7 +108,7 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
                                    "p95": float(np.percentile(period, 95)) if period.size else None},
             "late_p95_s": 0.0 if n else None, "missed_ticks": 0, "late_substeps": 0,
             "on_time_fraction": 1.0 if n else None, "received": received, "rejected": {}, "stale": stale,
-            "overwritten": overwritten, "expired": expired, "message_age_s": _quantiles(mine.tolist()),
+            "overwritten": overwritten, "expired": expired, "message_age_s": _quantiles(mine),
             "events": events[agent]}
     for kind, box in runs.boxes.items():
         ls = runs.links[kind]
@@ -115,7 +123,7 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
                 if sent or rec:
                     links[f"{src}->{dst}"] = {"sent": sent, "received": rec, "lost": max(sent - rec, 0)}
     ages_all = np.concatenate(all_ages) if all_ages else np.array([])
-    return {"agents": agents, "links": dict(sorted(links.items())), "message_age_s": _quantiles(ages_all.tolist())}
+    return {"agents": agents, "links": dict(sorted(links.items())), "message_age_s": _quantiles(ages_all)}
 
 
 def analyse_batched(scenario: Scenario, runs: BatchRuns, b: int, model: FaultModel, *, duration: float,

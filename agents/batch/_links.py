@@ -101,6 +101,9 @@ class LinkDraws:
         self.random_delay = bool((self.family > 0).any() or (self.jitter > 0).any())
         self.lossy = bool((self.p_loss > 0).any() or self.ge.any())
         self.dups = bool((self.p_dup > 0).any())
+        self.bursts = bool(self.ge.any())
+        self.uniform = bool((self.family == 1).any())
+        self.normal = bool((self.family >= 2).any())
         self.max_after = int(use_after(np.array([min(bound, MAX_DELAY_S)]), rate)[0])
         fixed = use_after(np.where(self.valid, self.const, self.const.max(initial=0.0)), rate)
         self.fixed_after: np.ndarray | int = int(fixed.flat[0]) if fixed.size and np.all(fixed == fixed.flat[0]) \
@@ -134,7 +137,7 @@ class LinkDraws:
         if self.random_delay:
             names += ["delay", "jitter"]
         if self.lossy:
-            names += ["loss"] + (["chain"] if self.ge.any() else [])
+            names += ["loss"] + (["chain"] if self.bursts else [])
         if self.dups:
             names += ["dup", "delay2", "jitter2"]
         return tuple(names)
@@ -148,7 +151,7 @@ class LinkDraws:
             for b, rng in enumerate(self._rngs):  # each run its own stream: independent of the batch's make-up
                 stacked[:, :, b] = rng.random((_BLOCK, len(names), *shape))
             self._block = {name: stacked[:, j] for j, name in enumerate(names)}
-            if (self.family >= 2).any():
+            if self.normal:
                 self._normal = np.stack([rng.standard_normal((_BLOCK, 2, *shape)) for rng in self._rngs], axis=2)
             self._i = 0
         i = self._i
@@ -157,7 +160,7 @@ class LinkDraws:
 
     def _delay(self, u: np.ndarray, jit: np.ndarray, z: np.ndarray | None) -> np.ndarray:
         d = self.const
-        if (self.family == 1).any():
+        if self.uniform:
             d = np.where(self.family == 1, self.a + (self.b - self.a) * u, d)
         if z is not None:
             d = np.where(self.family == 2, self.a + self.b * z, d)
@@ -186,7 +189,7 @@ class LinkDraws:
             self.counts["partitioned"] += cut
             delivered = delivered & ~cut
         if self.lossy:
-            if self.ge.any():
+            if self.bursts:
                 p_gb, p_bg, good, bad_loss = self.ge_p
                 p = np.where(self.ge, np.where(self.bad, bad_loss, good), self.p_loss)
                 step = np.where(self.bad, u["chain"] >= p_bg, u["chain"] < p_gb)
