@@ -270,7 +270,8 @@ class Mailbox:
         if isinstance(after, int):
             slot = (k + after) % self.ring
             pend = self.pending[slot]
-            self.overwritten += delivered & (pend >= 0)
+            if not self.ordered:  # in-order links post one copy per slot: nothing to overwrite
+                self.overwritten += delivered & (pend >= 0)
             np.copyto(pend, k, where=delivered)
             for q in self.fields:
                 np.copyto(self.pending_values[q][slot], values[q], where=delivered[..., None])

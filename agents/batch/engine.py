@@ -81,7 +81,7 @@ class BatchRuns:
     leader: dict[str, np.ndarray]  # x0, v0, u0: (S, dim)
     followers: dict[str, np.ndarray]  # recorded signal -> (S, B, N, dim)
     died: np.ndarray  # (B, N) tick of divergence (K: never)
-    sent: np.ndarray  # (B, N, S_f) follower messages per link; leader ones in leader_sent (B, N)
+    sent: np.ndarray  # (B, N, S_f) messages published per follower link (the leader publishes at every tick)
     boxes: dict[str, Mailbox]  # "followers", "leader"
     links: dict[str, LinkSet]
     ages: dict[str, np.ndarray]  # per mailbox: (K, B, N, S) sender tick held at each tick (-1 none)
@@ -174,7 +174,6 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     ages = {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()}  # written every tick
     alive = np.ones((B, N), dtype=bool)
     died = np.full((B, N), K)
-    sent = np.zeros((B, *fl.valid.shape), dtype=np.int64)
     b_full = np.where(ll.valid, ll.weight, 0.0)[None]  # (1, N, 1)
     w_slots = [fl.weight[None, :, s, None] for s in range(fl.valid.shape[1])]
     f_valid = np.broadcast_to(fl.valid[None], (B, *fl.valid.shape))
@@ -239,7 +238,6 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
                 lead_rec[name][j] = track[name][k]
         # the messages of this tick
         sending = f_valid if everybody_alive else alive[:, fl.src] & f_valid
-        sent += sending
         values = {q: obs[q][:, fl.src] for q in alg.shared}
         _post(fbox, faults["followers"], k, now, sending, values)
         lvalues = {q: track[q][k] for q in alg.leader_fields}  # (dim,): broadcast to every link
@@ -248,6 +246,7 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
         box.drain(K)
     counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
               for name in ("offered", "lost", "partitioned", "duplicated")}
+    sent = faults["followers"].counts["offered"]  # every message a live follower published, per link
     return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
 
 
