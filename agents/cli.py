@@ -27,6 +27,7 @@ from lftrack.agents.cli_args import (
     out_dir,
     out_file,
     positive_float,
+    positive_floats,
     positive_int,
     probabilities,
     run_id,
@@ -120,6 +121,8 @@ def _check_size(scenario: Any, args: argparse.Namespace, *, reference: bool = Fa
     from lftrack.scenarios import check_run_size
 
     given = {k: getattr(args, k, None) for k in ("duration", "dt", "rate")}
+    if isinstance(given["rate"], list):  # sweep --rate: the fastest of its rates
+        given["rate"] = max(given["rate"])
     check_run_size(scenario, duration=given["duration"], dt=given["dt"], rate_hz=given["rate"], reference=reference,
                    keys={("rate_hz" if k == "rate" else k): f"--{k}" for k, v in given.items() if v is not None})
 
@@ -149,7 +152,20 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = scenarios.load(args.scenario)
     _check_size(scenario, args)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "run")
-    if args.virtual:
+    if args.engine == "batch" and not args.virtual:
+        print("lftrack run: --engine batch needs --virtual (real agents are processes)", file=sys.stderr)
+        return 2
+    why: list[str] = []
+    if args.virtual and args.engine == "batch":
+        from lftrack.agents.batch import run_batch_to_dir, unbatchable
+
+        why = unbatchable(scenario)
+        if why:
+            print(f"lftrack run: the batched engine cannot run {scenario.name} ({', '.join(why)}); "
+                  "falling back to the agent runner", file=sys.stderr)
+    if args.virtual and args.engine == "batch" and not why:
+        metrics = run_batch_to_dir(scenario, out, seed=args.seed, duration=args.duration)
+    elif args.virtual:
         from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
         metrics = run_virtual_to_dir(scenario, out, seed=args.seed, duration=args.duration,
@@ -225,44 +241,45 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
     from lftrack.agents.rundir import default_out_dir
     from lftrack.agents.sweep import sweep
+    from lftrack.agents.sweep_axes import variants
 
-    scenario = _with_overrides(scenarios.load(args.scenario), args)
+    scenario = scenarios.load(args.scenario)
     _check_size(scenario, args)
-    out = Path(args.out) if args.out else default_out_dir(scenario.name, "sweep")
-    table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out, duration=args.duration)
-    grid = table.grid("tail_error")
-    warned = {(c["delay"], c["loss"]) for c in table.cells if c["warnings"]}
-    print(f"steady tracking error max|x_i - x0| over the last {TAIL_WINDOW_S:g} s (rows: delay s, columns: loss)")
-    print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
-    for d, row in zip(table.delays, grid, strict=True):
-        print(f"{d:>12g} " + "".join(f"{v:>8.3f}{'!' if (d, p) in warned else ' '}"
-                                     for p, v in zip(table.losses, row, strict=True)))
-    if warned:
-        print(f"!: {len(warned)} cell(s) with health warnings (see report.md)")
-    print(f"ideal graph, same tick: {table.ideal.get('tail_error', float('nan')):.3f}")
-    print(f"sweep directory: {out}")
+    algorithms = [a for a in (args.algorithm or "").split(",") if a.strip()]
+    grid_variants = variants(scenario, params=args.param or [], algorithms=algorithms, rates=args.rate or [])
+    name = scenario.name + (f"-{algorithms[0]}" if len(algorithms) == 1 else "")
+    out = Path(args.out) if args.out else default_out_dir(name, "sweep")
+    try:
+        table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out,
+                      duration=args.duration, engine=args.engine, variants=grid_variants)
+    except ValueError as exc:
+        print(f"lftrack sweep: {exc}", file=sys.stderr)
+        return 2
+    print(f"steady tracking error max|x_i - x0| over the last {TAIL_WINDOW_S:g} s (rows: delay s, columns: loss), "
+          f"mean over {args.seeds} seed(s)")
+    for label in table.variants:
+        grid = table.grid("tail_error", label)
+        warned = {(c["delay"], c["loss"]) for c in table.cells if c["warnings"] and c["variant"] == label}
+        if label:
+            print(f"[{label}] engine {table.engines[label]}")
+        print("delay \\ loss " + "".join(f"{p:>9g}" for p in table.losses))
+        for d, row in zip(table.delays, grid, strict=True):
+            print(f"{d:>12g} " + "".join(f"{v:>8.3f}{'!' if (d, p) in warned else ' '}"
+                                         for p, v in zip(table.losses, row, strict=True)))
+        if warned:
+            print(f"!: {len(warned)} cell(s) with health warnings (see report.md)")
+        print(f"ideal graph, same tick: {table.ideals[label].get('tail_error') or float('nan'):.3f}")
+    print(f"sweep directory: {out} (report.md: 95% intervals)")
     return 0
 
 
-def _with_overrides(scenario: Any, args: argparse.Namespace) -> Any:
-    """``--algorithm`` and ``--rate`` of ``sweep``: the same scenario with another algorithm or tick rate."""
-    import dataclasses
+def _param(text: str) -> tuple[str, list[Any]]:
+    from lftrack.agents.sweep_axes import parse_param
 
-    from lftrack.agents.core.algorithms import AlgorithmError, get_algorithm
-
-    if args.algorithm:
-        try:
-            algorithm = get_algorithm(args.algorithm)
-        except AlgorithmError as exc:
-            raise ScenarioError(scenario.source, "--algorithm", str(exc)) from None
-        if algorithm.order != scenario.algorithm.order:
-            raise ScenarioError(scenario.source, "--algorithm", f"{algorithm.name} is of order {algorithm.order}, "
-                                f"the scenario's plant of order {scenario.algorithm.order}")
-        scenario = dataclasses.replace(scenario, algorithm=algorithm, name=f"{scenario.name}-{algorithm.name}")
-    if args.rate:
-        scenario = dataclasses.replace(scenario, runtime=dataclasses.replace(scenario.runtime, rate_hz=args.rate,
-                                                                             rates={}))
-    return scenario
+    try:
+        return parse_param(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def cmd_compose(args: argparse.Namespace) -> int:
@@ -372,6 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seed of tick jitter and link faults (real and virtual alike)")
     p.add_argument("--record", action="store_true",
                    help="with --virtual: record every input of each agent, for `lftrack replay` (real runs always do)")
+    p.add_argument("--engine", choices=("agents", "batch"), default="agents",
+                   help="with --virtual: the agent runner (default; real cores, codec, bus) or the batched engine "
+                        "(same algebra on arrays, faster; falls back where it cannot batch)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("replay", help="re-execute a run's agents from their records; exit 1 unless it matches",
@@ -412,8 +432,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=positive_int, default=1, help="parallel worker processes (default: 1)")
     p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--out", type=out_dir, help="sweep directory (default: runs/<scenario>-sweep-<time>)")
-    p.add_argument("--algorithm", help="run the scenario with this algorithm instead (same order), e.g. leader-relay")
-    p.add_argument("--rate", type=positive_float, help="every agent's tick rate, Hz (default: the scenario's)")
+    p.add_argument("--algorithm", help="algorithm(s) instead of the scenario's (same order), comma list: side by side, "
+                                       "e.g. first-order,first-order-simplified")
+    p.add_argument("--rate", type=positive_floats,
+                   help="every agent's tick rate(s), Hz, comma list (default: the scenario's)")
+    p.add_argument("--param", type=_param, action="append",
+                   help="sweep a scenario value too, KEY=V1,V2,... (repeatable), e.g. params.c=0.25,0.5,1")
+    p.add_argument("--engine", choices=("auto", "batch", "agents"), default="auto",
+                   help="auto (default): the batched engine where it applies, else the agent runner")
     p.set_defaults(handler=cmd_sweep)
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")

@@ -13,8 +13,8 @@ import tempfile
 from pathlib import Path
 
 __all__ = ["agent_id", "bound", "cfg_entry", "existing_file", "finite_float", "folder", "non_negative_float",
-           "non_negative_int",
-           "non_negatives", "out_dir", "out_file", "positive_float", "positive_int", "probabilities", "run_id"]
+           "non_negative_int", "non_negatives", "out_dir", "out_file", "positive_float", "positive_floats",
+           "positive_int", "probabilities", "run_id"]
 
 Error = argparse.ArgumentTypeError
 
@@ -89,6 +89,14 @@ def _numbers(text: str, what: str, low: float, high: float) -> list[float]:
 def non_negatives(text: str) -> list[float]:
     """Delays in s: a comma list of finite numbers >= 0."""
     return _numbers(text, "numbers >= 0", 0.0, math.inf)
+
+
+def positive_floats(text: str) -> list[float]:
+    """Tick rates in Hz: a comma list of finite numbers > 0."""
+    values = _numbers(text, "numbers > 0", 0.0, math.inf)
+    if 0.0 in values:
+        raise Error(f"expected comma-separated numbers > 0, got 0 in {text!r}")
+    return values
 
 
 def probabilities(text: str) -> list[float]:
