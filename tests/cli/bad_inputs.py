@@ -180,7 +180,7 @@ CASES: tuple[Case, ...] = (
     _flag("loss-nan-flag", "`sweep --loss nan`", "sweep {good} --loss nan", "--loss", "finite number"),
     _flag("delay-negative", "`sweep --delay -0.01`", "sweep {good} --delay=-0.01", "--delay", "numbers >= 0"),
     _flag("delay-empty", "`sweep --delay 0,,1`", "sweep {good} --delay 0,,1", "--delay", "comma-separated"),
-    _flag("rate-zero", "`sweep --rate 0`", "sweep {good} --rate 0", "--rate", "number > 0"),
+    _flag("rate-zero", "`sweep --rate 0`", "sweep {good} --rate 0", "--rate", "numbers > 0"),
     _flag("sweep-algorithm", "`sweep --algorithm nosuch`", "sweep {good} --algorithm nosuch", "--algorithm",
           "nosuch"),
     _flag("sweep-duration-inf", "`sweep --duration inf`", "sweep {good} --duration inf", "--duration",
