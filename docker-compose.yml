@@ -14,6 +14,10 @@
 #   LFTRACK_RUN_DIR           host folder for the run directory (default ./runs/compose)
 #   LFTRACK_UID, LFTRACK_GID  owner of that folder, the collector runs as it (default 1000:1000)
 #   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447 with --profile router
+#   LFTRACK_RUN               run id of the stack (default compose); the estimates of each start flow
+#                             under <run>-<t0 in ms>, so packets of an earlier run never match
+#   LFTRACK_START_TOKEN       a secret for collector and agents: agents take only starts signed with it
+#                             (default none: any peer on the stack's network can start the agents)
 #   ZENOH_ROUTER_IMAGE        image of the router (default the official one, pulled from Docker Hub)
 
 x-agent: &agent
@@ -47,6 +51,7 @@ x-agent: &agent
     - lftrack-agent
   environment:
     LFTRACK_ROUTER: "${LFTRACK_ROUTER:-}"
+    LFTRACK_START_TOKEN: "${LFTRACK_START_TOKEN:-}"
   volumes:
     - "telemetry:/runs"
   healthcheck:
@@ -59,17 +64,18 @@ x-agent: &agent
 services:
   leader:
     <<: *agent
-    command: [--scenario, paper-first-order, --id, leader, --run, compose, --out, /runs/telemetry,
-              --start-timeout, "86400", -l, "tcp/0.0.0.0:7447", -e, "tcp/f1:7447"]
+    command: [--scenario, paper-first-order, --id, leader, --run, "${LFTRACK_RUN:-compose}",
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
+              -e, "tcp/f1:7447"]
     depends_on:
       f1:
         condition: service_healthy
 
   f1:
     <<: *agent
-    command: [--scenario, paper-first-order, --id, f1, --run, compose, --out, /runs/telemetry,
-              --start-timeout, "86400", -l, "tcp/0.0.0.0:7447", -e, "tcp/f2:7447",
-              -e, "tcp/f5:7447"]
+    command: [--scenario, paper-first-order, --id, f1, --run, "${LFTRACK_RUN:-compose}",
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
+              -e, "tcp/f2:7447", -e, "tcp/f5:7447"]
     depends_on:
       f2:
         condition: service_healthy
@@ -78,32 +84,35 @@ services:
 
   f2:
     <<: *agent
-    command: [--scenario, paper-first-order, --id, f2, --run, compose, --out, /runs/telemetry,
-              --start-timeout, "86400", -l, "tcp/0.0.0.0:7447", -e, "tcp/f3:7447"]
+    command: [--scenario, paper-first-order, --id, f2, --run, "${LFTRACK_RUN:-compose}",
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
+              -e, "tcp/f3:7447"]
     depends_on:
       f3:
         condition: service_healthy
 
   f3:
     <<: *agent
-    command: [--scenario, paper-first-order, --id, f3, --run, compose, --out, /runs/telemetry,
-              --start-timeout, "86400", -l, "tcp/0.0.0.0:7447", -e, "tcp/f4:7447"]
+    command: [--scenario, paper-first-order, --id, f3, --run, "${LFTRACK_RUN:-compose}",
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
+              -e, "tcp/f4:7447"]
     depends_on:
       f4:
         condition: service_healthy
 
   f4:
     <<: *agent
-    command: [--scenario, paper-first-order, --id, f4, --run, compose, --out, /runs/telemetry,
-              --start-timeout, "86400", -l, "tcp/0.0.0.0:7447", -e, "tcp/f5:7447"]
+    command: [--scenario, paper-first-order, --id, f4, --run, "${LFTRACK_RUN:-compose}",
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
+              -e, "tcp/f5:7447"]
     depends_on:
       f5:
         condition: service_healthy
 
   f5:
     <<: *agent
-    command: [--scenario, paper-first-order, --id, f5, --run, compose, --out, /runs/telemetry,
-              --start-timeout, "86400", -l, "tcp/0.0.0.0:7447"]
+    command: [--scenario, paper-first-order, --id, f5, --run, "${LFTRACK_RUN:-compose}",
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447"]
 
   collector:
     image: "${LFTRACK_IMAGE:-lftrack:latest}"
@@ -123,13 +132,14 @@ services:
         fi
         exec lftrack collect "$$@"
       - lftrack-collect
-    command: [--scenario, paper-first-order, --run, compose, --telemetry, /runs/telemetry, --out, /out,
-              --speed, "${LFTRACK_SPEED:-1}", --duration, "${LFTRACK_DURATION:-60}",
+    command: [--scenario, paper-first-order, --run, "${LFTRACK_RUN:-compose}", --telemetry, /runs/telemetry,
+              --out, /out, --speed, "${LFTRACK_SPEED:-1}", --duration, "${LFTRACK_DURATION:-60}",
               --require-tracking, "${LFTRACK_REQUIRE_TRACKING:-none}", -e, "tcp/leader:7447",
               -e, "tcp/f1:7447", -e, "tcp/f2:7447", -e, "tcp/f3:7447", -e, "tcp/f4:7447",
               -e, "tcp/f5:7447"]
     environment:
       LFTRACK_ROUTER: "${LFTRACK_ROUTER:-}"
+      LFTRACK_START_TOKEN: "${LFTRACK_START_TOKEN:-}"
     volumes:
       - "telemetry:/runs:ro"
       - "${LFTRACK_RUN_DIR:-./runs/compose}:/out"

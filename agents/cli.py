@@ -1,4 +1,5 @@
-"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | scenarios | check``."""
+"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | certs | scenarios |
+check``."""
 
 from __future__ import annotations
 
@@ -103,7 +104,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from lftrack.agents.runtime.launch import run_to_dir
 
-        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed)
+        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed, run=args.run,
+                             config=_config_file(args), cfg=args.cfg, secure=args.secure)
     print(summary_table(metrics))
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
@@ -122,12 +124,13 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
-    zopts = _zenoh_options(args)
-    opts = AgentOptions(run=args.run, agent_id=args.id, out=Path(args.out), t0=args.t0, speed=args.speed,
-                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed)
     try:
+        zopts = _zenoh_options(args, args.id, _run_id(args, "agent"))
+        opts = AgentOptions(run=_run_id(args, "agent"), agent_id=args.id, out=Path(args.out), t0=args.t0,
+                            speed=args.speed, duration=args.duration, start_timeout=args.start_timeout, seed=args.seed,
+                            start_token=_start_token())
         return asyncio.run(agent_main(scenario, opts, zopts))
-    except (ValueError, RuntimeError) as exc:
+    except (ValueError, RuntimeError) as exc:  # SecureError is a RuntimeError
         print(f"lftrack agent: {exc}", file=sys.stderr)
         return 2
 
@@ -213,11 +216,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "collect")
-    zopts = _zenoh_options(args)
-    opts = CollectOptions(run=args.run, telemetry=Path(args.telemetry), out=out, speed=args.speed,
-                          duration=args.duration, presence_timeout=args.presence_timeout,
-                          require_tracking=args.require_tracking)
     try:
+        from lftrack.agents.secure import COORDINATOR
+
+        zopts = _zenoh_options(args, COORDINATOR, _run_id(args, "collect"))
+        opts = CollectOptions(run=_run_id(args, "collect"), telemetry=Path(args.telemetry), out=out, speed=args.speed,
+                              duration=args.duration, presence_timeout=args.presence_timeout,
+                              require_tracking=args.require_tracking, start_token=_start_token())
         metrics, ok = collect_to_dir(scenario, opts, zopts)
     except PermissionError as exc:
         print(f"lftrack collect: {exc} (in a compose stack: set LFTRACK_UID/LFTRACK_GID to the owner of "
@@ -230,6 +235,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         print(f"lftrack collect: {exc}; run directory: {out}", file=sys.stderr)
         return 1
     print(summary_table(metrics))
+    _print_health(metrics)  # an attack is one of the warnings (under_attack)
     errors = metrics["tracking_per_follower"]
     print("tail |x_i - x0| per follower: " + ", ".join(f"{f} {'n/a' if e is None else f'{e:.3g}'}"
                                                          for f, e in errors.items()))
@@ -241,6 +247,28 @@ def cmd_collect(args: argparse.Namespace) -> int:
         print(f"lftrack collect: a follower did not track within {args.require_tracking:g}", file=sys.stderr)
         return 1
     return 0
+
+
+RUN_ENV = "LFTRACK_RUN"  # the run id of `lftrack agent` and `lftrack collect` when --run is not given
+
+
+def _run_id(args: argparse.Namespace, command: str) -> str:
+    """``--run``, else ``$LFTRACK_RUN``: there is no default, so that no two runs share an id by accident."""
+    from lftrack.transport.keys import validate_run_id
+
+    run = args.run or os.environ.get(RUN_ENV)
+    if not run:
+        raise ValueError(f"lftrack {command} needs the run id: --run RUN or {RUN_ENV}=RUN, the same for every agent "
+                         "of the run and its coordinator, and a fresh one per run (e.g. --run demo-$(date +%s))")
+    return validate_run_id(run)
+
+
+def _start_token() -> bytes | None:
+    """The run's start token from the environment (``LFTRACK_START_TOKEN``; empty or unset: none)."""
+    from lftrack.agents.runtime.process import START_TOKEN_ENV
+
+    token = os.environ.get(START_TOKEN_ENV, "")
+    return token.encode() if token else None
 
 
 def _bound(text: str) -> float | None:
@@ -276,11 +304,41 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
                    help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
 
 
-def _zenoh_options(args: argparse.Namespace) -> Any:
+def _zenoh_options(args: argparse.Namespace, ident: str | None = None, run: str | None = None) -> Any:
+    """The session flags; with ``--secure DIR``, TLS endpoints and the certificate and ACL of ``ident``."""
     from lftrack.transport.zenoh_link import ZenohOptions
 
-    config = args.config or os.environ.get(ZENOH_CONFIG_ENV) or None  # -c wins over the environment, like zenoh
-    return ZenohOptions(mode=args.mode, connect=args.connect, listen=args.listen, config_file=config, cfg=args.cfg)
+    cfg, listen = list(args.cfg), list(args.listen)
+    if getattr(args, "secure", None):
+        from lftrack.agents.secure import SecureError, secure_cfg
+
+        plain = [e for e in [*args.connect, *args.listen] if not e.startswith("tls/")]
+        if plain:
+            raise SecureError(f"--secure talks TLS only: give tls/ endpoints, not {plain}")
+        cfg += secure_cfg(Path(args.secure), ident or "", run=run or "")
+        if not listen and args.mode == "peer":
+            listen = ["tls/127.0.0.1:0"]
+    return ZenohOptions(mode=args.mode, connect=args.connect, listen=listen, config_file=_config_file(args), cfg=cfg)
+
+
+def _config_file(args: argparse.Namespace) -> str | None:
+    """``-c FILE``, else ``$ZENOH_CONFIG``: -c wins over the environment, like zenoh's own tools."""
+    return args.config or os.environ.get(ZENOH_CONFIG_ENV) or None
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from lftrack import scenarios
+    from lftrack.agents.secure import SecureError, write_certs
+
+    scenario = scenarios.load(args.scenario)
+    try:
+        out = write_certs(scenario, Path(args.out), run=_run_id(args, "certs"), hosts=args.host, days=args.days)
+    except (SecureError, ValueError) as exc:
+        print(f"lftrack certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote a CA, keys and certificates for {', '.join([*scenario.agent_ids, 'coordinator'])} and the "
+          f"run's access control to {out}; give each machine ca.pem, acl.json5, run.json and its own <id>.pem/.key")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -306,19 +364,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
     p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
+    p.add_argument("--run", help="run id (default: a fresh one; reuse one only on purpose)")
+    p.add_argument("-c", "--config", help="zenoh configuration file for the launcher and every agent")
+    p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="zenoh config entry for the launcher and every agent, VALUE in JSON5 (repeatable)")
+    p.add_argument("--secure", action="store_true",
+                   help="mutual TLS with a fresh CA and per-agent certificates, and access control from the graph")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--id", required=True, help="agent id: leader, f1, f2, ...")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--run", help="run id shared by every agent of the run and its coordinator (default: "
+                   "$LFTRACK_RUN; required). Starts are checked against $LFTRACK_START_TOKEN when it is set")
     _add_zenoh_flags(p)
     p.add_argument("--out", default="telemetry", help="folder for this agent's telemetry file")
     p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
-    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second, with --t0")
-    p.add_argument("--duration", type=_positive, help="simulated seconds, with --t0")
+    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second: with --t0, the run's; "
+                   "else a start with another speed is refused")
+    p.add_argument("--duration", type=_positive, help="simulated seconds: with --t0, the run's; else a start with "
+                   "another duration is refused")
     p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
     p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS (tls/ "
+                   "endpoints only) and the run's access control")
     p.set_defaults(handler=cmd_agent)
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
@@ -337,7 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("compose", help="print a docker-compose file for a scenario (one service per agent)")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", default="compose", help="run id of the stack")
+    p.add_argument("--run", help="run id of the stack (default: ${LFTRACK_RUN:-compose} in the file)")
     p.add_argument("--speed", type=_positive, help="default simulated seconds per wall second (LFTRACK_SPEED)")
     p.add_argument("--image", default="lftrack:latest", help="default image of the services (LFTRACK_IMAGE)")
     p.add_argument("--out", help="write the file here instead of printing it")
@@ -347,7 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    p.add_argument("--run", help="run id shared by every agent of the run (default: $LFTRACK_RUN; required). "
+                   "Starts are signed with $LFTRACK_START_TOKEN when it is set")
     _add_zenoh_flags(p)
     p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
     p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")
@@ -355,10 +425,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--presence-timeout", type=_positive, default=60.0,
                    help="seconds to wait for every agent's liveliness token")
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS (tls/ "
+                   "endpoints only) and the run's access control, as the coordinator")
     p.add_argument("--require-tracking", type=_bound, default=None, metavar="BOUND",
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
                         "(default none)")
     p.set_defaults(handler=cmd_collect)
+
+    p = sub.add_parser("certs", help="a per-run CA, per-agent certificates and access control for --secure runs")
+    p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
+    p.add_argument("--run", help="the run id the certificates are for (default: $LFTRACK_RUN; required)")
+    p.add_argument("--out", required=True, help="folder to write into")
+    p.add_argument("--host", action="append", default=[], metavar="NAME",
+                   help="an extra DNS name or IP address every certificate is valid for (repeatable)")
+    p.add_argument("--days", type=int, default=30, help="validity of the certificates in days")
+    p.set_defaults(handler=cmd_certs)
 
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one a line")
     p.set_defaults(handler=cmd_scenarios)

@@ -11,6 +11,12 @@ clean exit (the end of the run, or its coordinator vanished because the agent wa
 can rejoin; the collector re-sends the start to agents that come back. Setting ``LFTRACK_ROUTER``
 (e.g. ``tcp/router:7447``, profile ``router``) switches agents and collector to ``--mode client``.
 
+The run id is ``${LFTRACK_RUN:-compose}`` unless ``--run`` fixes one: a name for the control plane (starts and
+liveliness), while the estimates of every start flow under ``<run>-<t0 in ms>``
+(:func:`lftrack.transport.keys.data_run_id`), so packets of an earlier run on the same id never match a later
+one. ``LFTRACK_START_TOKEN``, when set, is shared by collector and agents: the agents then take only starts
+signed with it.
+
 The YAML is written by hand (no YAML library needed) so the output is stable byte for byte: the
 checked-in ``docker-compose.yml`` is ``lftrack compose paper-first-order``.
 """
@@ -36,6 +42,7 @@ PORT = 7447
 TELEMETRY = "/runs/telemetry"  # inside the volume mounted on /runs (owned by the image's user)
 PLUGINS = "/plugins"  # where --pythonpath is mounted in every container
 
+RUN_ENV_DEFAULT = "${LFTRACK_RUN:-compose}"  # the stack's run id unless `lftrack compose --run` fixes one
 _PLAIN = re.compile(r"[A-Za-z/_.-][A-Za-z0-9_./-]*")
 _YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "~"}
 
@@ -106,16 +113,17 @@ def _block(script: str, indent: int) -> str:
     return "\n".join(" " * indent + line if line else line for line in script.rstrip("\n").split("\n"))
 
 
-def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed: float | None = None,
+def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, speed: float | None = None,
            image: str = DEFAULT_IMAGE, scenario_mount: str | None = None, plugins: str | None = None) -> str:
     """The compose file of ``scenario``; agents load it as ``scenario_ref`` (a shipped name, or a path
-    inside the containers that ``scenario_mount`` ("host:container:ro") provides). ``plugins``: a host folder
-    mounted read-only on :data:`PLUGINS` and put on every container's ``PYTHONPATH`` (algorithm plug-ins that a
-    scenario names as ``module:NAME``)."""
+    inside the containers that ``scenario_mount`` ("host:container:ro") provides). Without ``run``, the run id is
+    ``${LFTRACK_RUN:-compose}``. ``plugins``: a host folder mounted read-only on :data:`PLUGINS` and put on every
+    container's ``PYTHONPATH`` (algorithm plug-ins that a scenario names as ``module:NAME``)."""
     generator = " ".join(["lftrack compose", scenario_mount.split(":")[0] if scenario_mount else scenario_ref,
-                          *(["--run", run] if run != "compose" else []), *(["--speed", _fmt(speed)] if speed else []),
+                          *(["--run", run] if run is not None else []), *(["--speed", _fmt(speed)] if speed else []),
                           *(["--image", image] if image != DEFAULT_IMAGE else []),
                           *(["--pythonpath", plugins] if plugins else [])])
+    run = RUN_ENV_DEFAULT if run is None else run
     speed = speed or scenario.runtime.speed
     agents = scenario.agent_ids
     dials = mesh(scenario, {a: f"tcp/{a}:{PORT}" for a in agents})
@@ -140,6 +148,11 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "#   LFTRACK_RUN_DIR           host folder for the run directory (default ./runs/compose)",
         "#   LFTRACK_UID, LFTRACK_GID  owner of that folder, the collector runs as it (default 1000:1000)",
         "#   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447 with --profile router",
+        *(["#   LFTRACK_RUN               run id of the stack (default compose); the estimates of each start flow",
+           "#                             under <run>-<t0 in ms>, so packets of an earlier run never match"]
+          if run == RUN_ENV_DEFAULT else []),
+        "#   LFTRACK_START_TOKEN       a secret for collector and agents: agents take only starts signed with it",
+        "#                             (default none: any peer on the stack's network can start the agents)",
         "#   ZENOH_ROUTER_IMAGE        image of the router (default the official one, pulled from Docker Hub)",
         "",
         "x-agent: &agent",
@@ -157,6 +170,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "    - lftrack-agent",
         "  environment:",
         f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        f"    LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         *pythonpath,
         "  volumes:",
         *[f"    - {_q(m)}" for m in mounts],
@@ -204,6 +218,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "    command: " + _flow(cmd, 13),
         "    environment:",
         f"      LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        f"      LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         *["  " + line for line in pythonpath],
         "    volumes:",
         *[f"      - {_q(m)}" for m in ["telemetry:/runs:ro", *mounts[1:], "${LFTRACK_RUN_DIR:-./runs/compose}:/out"]],
@@ -225,7 +240,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
     return "\n".join(head + body) + "\n"
 
 
-def compose_file(name_or_path: str, *, run: str = "compose", speed: float | None = None,
+def compose_file(name_or_path: str, *, run: str | None = None, speed: float | None = None,
                  image: str = DEFAULT_IMAGE, out: Path | None = None, pythonpath: str | Path | None = None) -> str:
     """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder);
     ``pythonpath``: a folder of algorithm plug-ins, bind-mounted the same way and put on ``PYTHONPATH``."""

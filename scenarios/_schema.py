@@ -18,6 +18,7 @@ from typing import Any
 from lftrack.agents.core.discrete import DEFAULT_DISCRETIZATION, DISCRETIZATIONS
 from lftrack.agents.core.params import REMEDIES
 from lftrack.agents.core.reference import METHODS
+from lftrack.agents.runtime.guard import DEFAULT_MAX_FUTURE, PLAUSIBLE_FACTOR
 
 __all__ = ["KEYS", "REQUIRED", "SCALARS", "Key", "SchemaError", "children", "is_table", "lookup", "normalise"]
 
@@ -65,6 +66,8 @@ class Key:
         limit = " > 0" if self.positive else "" if self.minimum is None else f" >= {self.minimum:g}"
         if self.kind == "number or numbers":
             text = f"number{limit}, or a list of one per follower"
+        elif self.kind == "number or auto":
+            text = f'number{limit}, or `"auto"`'
         else:
             text += limit
         if self.choices:
@@ -133,7 +136,7 @@ KEYS: tuple[Key, ...] = (
     Key("simulation.dt", "number", "fixed step, s", 1e-3, positive=True),
     Key("simulation.method", "string", "integrator", "rk4", choices=METHODS),
     Key("simulation.record_dt", "number", "sampling of the time series (every run), s", 0.01, positive=True),
-    Key("runtime", "table", "how agents tick"),
+    Key("runtime", "table", "how agents tick, and what they accept"),
     Key("runtime.rate_hz", "number", "tick rate of every agent", 100.0, positive=True),
     Key("runtime.rates", "table", "per-agent tick rates, by agent id (`leader`, `f1`, ...)"),
     Key("runtime.rates.*", "number", "tick rate of that agent, Hz", positive=True),
@@ -144,6 +147,13 @@ KEYS: tuple[Key, ...] = (
     Key("runtime.discretization", "string", "how agents and the ideal run at the same tick step the sgn terms: "
         "`implicit` (proximal, no chattering, d_i settles) or `explicit` (as printed)", DEFAULT_DISCRETIZATION,
         choices=DISCRETIZATIONS),
+    Key("runtime.max_future", "number", "refuse a message stamped more than this ahead of the receiver's clock "
+        "(simulated s; the spread of `network.clock_offset` is added), counted as `future`: one message stamped "
+        "far ahead would otherwise make every genuine one look stale", DEFAULT_MAX_FUTURE, positive=True),
+    Key("runtime.plausible", "number or auto", "refuse a message carrying a value beyond +-this (any field, any "
+        "component), counted as `implausible`, so that one packet cannot make an agent diverge; `\"auto\"`: "
+        f"{PLAUSIBLE_FACTOR:g} x (largest initial position or velocity + the leader's reach over the run)", "auto",
+        positive=True),
     Key("network", "table", "faults: delay, loss, duplication per directed link, partitions, crashes, clock offsets; "
         "a clean network unless given"),
     Key("network.seed", "integer", "the scenario's own seed, mixed into the run's", minimum=0),

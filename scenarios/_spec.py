@@ -36,6 +36,9 @@ def scenario_spec(scenario: Scenario) -> dict[str, Any]:
                                "discretization": rt.discretization}
     if rt.max_age is not None:
         runtime["max_age"] = rt.max_age
+    runtime["max_future"] = rt.max_future
+    if rt.plausible is not None:
+        runtime["plausible"] = rt.plausible
     profiles = [profile_to_spec(pr) for pr in scenario.leader.profiles]
     spec: dict[str, Any] = {
         "name": scenario.name,

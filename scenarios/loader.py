@@ -22,6 +22,7 @@ from lftrack.agents.core.leader import LeaderModel
 from lftrack.agents.core.params import Params, Remedy
 from lftrack.agents.core.profiles import ProfileError, profile_from_spec
 from lftrack.agents.core.reference import Problem
+from lftrack.agents.runtime.guard import DEFAULT_MAX_FUTURE
 from lftrack.scenarios import _schema
 from lftrack.scenarios._network import parse_network
 from lftrack.scenarios._validate import ScenarioError, Table
@@ -46,10 +47,12 @@ class SimulationSettings:
 
 @dataclass(frozen=True)
 class RuntimeSettings:
-    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period).
+    """How agents tick: ``rate_hz`` for all, per-agent ``rates``, tick ``jitter`` (fraction of a period); what they
+    accept: stamps at most ``max_future`` ahead of their clock, values within ``plausible`` (``None``: derived from
+    the scenario, see :mod:`lftrack.agents.runtime.guard`).
 
     ``discretization``: the agents' (and the same-tick Euler reference's) step of the sgn terms,
-    ``"implicit"`` (default, :mod:`lftrack.agents.core.discrete`) or ``"explicit"`` (as printed).
+    ``"explicit"`` (as printed) or ``"implicit"`` (:mod:`lftrack.agents.core.discrete`).
     """
 
     rate_hz: float = 100.0
@@ -58,6 +61,8 @@ class RuntimeSettings:
     speed: float = 1.0
     max_age: float | None = None  # opt-in: ignore a neighbour's value older than this (simulated s)
     discretization: str = DEFAULT_DISCRETIZATION
+    max_future: float = DEFAULT_MAX_FUTURE  # simulated s a stamp may be ahead of the receiver's clock (+ offsets)
+    plausible: float | None = None  # bound on |every exchanged value|; None ("auto"): derived from the scenario
 
     def rate_of(self, agent: str) -> float:
         return self.rates.get(agent, self.rate_hz)
@@ -256,4 +261,13 @@ def _runtime(t: Table, ids: list[str]) -> RuntimeSettings:
     jitter = t.get("jitter")
     if jitter >= 1:
         raise t.error("jitter", f"tick jitter is a fraction of the period in [0, 1), got {jitter}")
-    return RuntimeSettings(t.get("rate_hz"), rates, jitter, t.get("speed"), t.get("max_age"), t.get("discretization"))
+    plausible = t.raw("plausible", "auto")
+    if isinstance(plausible, str):
+        if plausible != "auto":
+            raise t.error("plausible", 'expected a number > 0 (the largest |value| an agent accepts) or "auto", '
+                          f"got {plausible!r}")
+        plausible = None
+    else:
+        plausible = t.number("plausible", positive=True)
+    return RuntimeSettings(t.get("rate_hz"), rates, jitter, t.get("speed"), t.get("max_age"), t.get("discretization"),
+                           t.get("max_future"), plausible)

@@ -23,12 +23,34 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import NamedTuple, Protocol, runtime_checkable
 
-__all__ = ["Handler", "Scheduler", "TokenHandler", "Transport", "TransportStatistics"]
+__all__ = ["Handler", "OversizePayload", "Scheduler", "TokenHandler", "Transport", "TransportStatistics"]
 
 #: Data handler: ``(key, payload)``; always invoked on the owner's loop thread.
 Handler = Callable[[str, bytes], None]
 #: Liveliness handler: ``(key, alive)``; always invoked on the owner's loop thread.
 TokenHandler = Callable[[str, bool], None]
+
+
+class OversizePayload(bytes):
+    """What a transport hands a handler for a payload too large to copy: no bytes, but ``len()`` is its size.
+
+    A transport that receives a payload beyond its ``max_payload`` delivers this instead of copying it, so that
+    a multi-megabyte packet costs nothing; every size check (``len(payload) > max_size``, as in
+    :func:`~lftrack.transport.wire.decode`) still sees the size it had and rejects it as ``oversize``.
+    """
+
+    size: int
+
+    def __new__(cls, size: int) -> OversizePayload:
+        obj = super().__new__(cls, b"")
+        obj.size = int(size)
+        return obj
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __repr__(self) -> str:
+        return f"OversizePayload({self.size})"
 
 
 class TransportStatistics(NamedTuple):
@@ -38,6 +60,7 @@ class TransportStatistics(NamedTuple):
     delivered: int  # handler invocations for data (one per matching subscription)
     bytes_out: int  # payload bytes of the accepted publications
     bytes_in: int  # payload bytes of the delivered data (counted per invocation)
+    overflowed: int = 0  # received, but dropped because the owner fell too far behind (zenoh: MAX_QUEUED)
 
 
 class Scheduler(Protocol):

@@ -8,6 +8,11 @@ Layout (``<run>`` a run id, ``<src>``/``<dst>``/``<agent>`` agent ids)::
     lftrack/<run>/control/start         the coordinator's start message (wire.StartMessage)
     lftrack/<run>/control/coordinator   liveliness token of the coordinator
 
+The control plane (start, liveliness) lives under the run id the agents were given; the estimate streams of
+one start live under :func:`data_run_id` (the run id and the start's ``t0`` in ms), so a payload recorded in an
+earlier run that reused the run id never matches a later one (it is not delivered, or fails the envelope
+check). :func:`new_run_id` gives a fresh, unguessable run id.
+
 Agent ids are ``"leader"`` and ``"f1"``, ``"f2"``, ... (no leading zeros); ``"alive"`` and
 ``"control"`` are reserved (neither is an agent id, so control keys are never data keys and
 faults never touch them). Run ids match ``[A-Za-z0-9_-]{1,64}``. :func:`key_matches` implements
@@ -18,9 +23,10 @@ in-memory transport.
 from __future__ import annotations
 
 import re
+import secrets
 from functools import lru_cache
 
-from lftrack.transport.errors import InvalidKeyError
+from lftrack.transport.errors import InvalidKeyError, shown
 
 __all__ = [
     "ALIVE",
@@ -32,9 +38,11 @@ __all__ = [
     "control_key",
     "coordinator_key",
     "data_key",
+    "data_run_id",
     "follower_id",
     "inbox_key",
     "key_matches",
+    "new_run_id",
     "parse_alive_key",
     "parse_data_key",
     "validate_agent_id",
@@ -55,7 +63,7 @@ _FORBIDDEN_CHARS = frozenset("#?$")  # zenoh reserves these; '$*' sub-chunk glob
 def validate_run_id(run: str) -> str:
     """Return ``run`` if it is a valid run id, else raise :class:`InvalidKeyError`."""
     if not isinstance(run, str) or _RUN_RE.fullmatch(run) is None:
-        raise InvalidKeyError(f"invalid run id {run!r}: expected 1..64 characters from [A-Za-z0-9_-]")
+        raise InvalidKeyError(f"invalid run id {shown(run, 80)}: expected 1..64 characters from [A-Za-z0-9_-]")
     return run
 
 
@@ -65,10 +73,25 @@ def validate_agent_id(agent: str) -> str:
         raise InvalidKeyError(f"{ALIVE!r} is reserved for liveliness keys and is not a valid agent id")
     if not isinstance(agent, str) or _AGENT_RE.fullmatch(agent) is None:
         raise InvalidKeyError(
-            f"invalid agent id {agent!r}: expected 'leader' or 'f<k>' with k a positive integer"
+            f"invalid agent id {shown(agent, 40)}: expected 'leader' or 'f<k>' with k a positive integer"
             " without leading zeros (f1, f2, ...)"
         )
     return agent
+
+
+def new_run_id(prefix: str = "run") -> str:
+    """A fresh run id, ``<prefix>-<16 random hex digits>``: unguessable, so no earlier run shares it."""
+    return validate_run_id(f"{prefix[:40]}-{secrets.token_hex(8)}")
+
+
+def data_run_id(run: str, t0: float) -> str:
+    """The run id of the estimate streams of the start at wall time ``t0``: ``<run>-<t0 in ms>``.
+
+    Every agent of one start derives the same id from the coordinator's ``t0``; a new start (a new ``t0``) gets a
+    new one even when ``run`` is reused. ``run`` is cut to 50 characters so that the id stays within 64.
+    """
+    validate_run_id(run)
+    return f"{run[:50]}-{round(t0 * 1000) % 10**13}"
 
 
 def follower_id(index: int) -> str:
@@ -113,7 +136,7 @@ def _split(key: str, what: str) -> list[str]:
         raise InvalidKeyError(f"{what} must be a str, got {type(key).__name__}")
     parts = key.split("/")
     if len(parts) != 4 or parts[0] != PREFIX:
-        raise InvalidKeyError(f"invalid {what} {key!r}: expected '{PREFIX}/<run>/<a>/<b>'")
+        raise InvalidKeyError(f"invalid {what} {shown(key, 160)}: expected '{PREFIX}/<run>/<a>/<b>'")
     return parts
 
 
@@ -127,7 +150,7 @@ def parse_alive_key(key: str) -> tuple[str, str]:
     """Split ``lftrack/<run>/alive/<agent>`` into ``(run, agent)``, validating each part."""
     _, run, alive, agent = _split(key, "liveliness key")
     if alive != ALIVE:
-        raise InvalidKeyError(f"invalid liveliness key {key!r}: third chunk must be {ALIVE!r}")
+        raise InvalidKeyError(f"invalid liveliness key {shown(key, 160)}: third chunk must be {ALIVE!r}")
     return validate_run_id(run), validate_agent_id(agent)
 
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from lftrack.transport import keys
 from lftrack.transport._start import (
+    MAC_SIZE,
     MAX_CLOCK_SKEW,
     MAX_DURATION,
     MAX_SPEED,
@@ -44,11 +45,13 @@ from lftrack.transport._start import (
     StartMessage,
     decode_start,
     encode_start,
+    start_mac,
 )
-from lftrack.transport.errors import REJECT_REASONS, InvalidKeyError, WireError
+from lftrack.transport.errors import REJECT_REASONS, InvalidKeyError, WireError, shown
 
 __all__ = [
     "FIELD_NAME",
+    "MAC_SIZE",
     "MAX_CLOCK_SKEW",
     "MAX_DIM",
     "MAX_DURATION",
@@ -65,6 +68,7 @@ __all__ = [
     "decode_start",
     "encode",
     "encode_start",
+    "start_mac",
     "trusted_message",
 ]
 
@@ -206,9 +210,9 @@ def decode(payload: bytes, *, max_size: int = 4096) -> Message:
         _reject_keys(obj)
     run, src, dst, seq, stamp, fields = obj["r"], obj["s"], obj["d"], obj["n"], obj["t"], obj["f"]
     if type(run) is not str or type(src) is not str or type(dst) is not str or not _ids_ok(run, src, dst):
-        raise WireError("type", f"run/src/dst {run!r}/{src!r}/{dst!r} are not a run id and agent ids")
+        raise WireError("type", f"run/src/dst {shown(run)}/{shown(src)}/{shown(dst)} are not a run id and agent ids")
     if type(seq) is not int or seq < 0:  # msgpack ints are < 2**64 by construction
-        raise WireError("type", f"seq must be an unsigned int, got {seq!r}")
+        raise WireError("type", f"seq must be an unsigned int, got {shown(seq)}")
     if type(stamp) is not float:
         raise WireError("type", f"stamp must be a float, got {type(stamp).__name__}")
     if not _isfinite(stamp):
@@ -244,7 +248,8 @@ def _reject_keys(obj: dict[Any, Any]) -> NoReturn:
     missing = _KEYS - obj.keys()
     if missing:
         raise WireError("missing", f"keys {sorted(missing)} absent")
-    raise WireError("unknown_field", f"unexpected keys {sorted(map(repr, obj.keys() - _KEYS))}")
+    unknown = sorted(map(shown, obj.keys() - _KEYS))
+    raise WireError("unknown_field", f"unexpected keys {', '.join(unknown[:8])}{' ...' if len(unknown) > 8 else ''}")
 
 
 def _reject_fields(fields: Any) -> NoReturn:
@@ -256,11 +261,11 @@ def _reject_fields(fields: Any) -> NoReturn:
         raise WireError("unknown_field", f"{len(fields)} fields, at most {MAX_FIELDS}")
     bad = [n for n in fields if type(n) is not str or FIELD_NAME.fullmatch(n) is None]
     if bad:
-        raise WireError("unknown_field", f"field names {[repr(n)[:40] for n in bad[:4]]} do not match "
+        raise WireError("unknown_field", f"field names {', '.join(map(shown, bad[:4]))} do not match "
                         f"{FIELD_NAME.pattern}")
     for name, blob in fields.items():
         if type(blob) is not bytes:
-            raise WireError("type", f"field {name!r} must be bin, got {type(blob).__name__}")
+            raise WireError("type", f"field {shown(name)} must be bin, got {type(blob).__name__}")
     lengths = {name: len(blob) for name, blob in fields.items()}
     raise WireError("dim", f"fields must all hold the same 1..{MAX_DIM} float64 values, got bytes {lengths}")
 
@@ -297,7 +302,7 @@ def check_envelope(msg: Message, *, key: str, run: str, me: str, neighbours: Col
     except InvalidKeyError as exc:
         raise WireError("key_mismatch", f"received on a key that is not a data key: {exc}") from None
     if key_parts != (msg.run, msg.src, msg.dst):
-        raise WireError("key_mismatch", f"key {key!r} vs payload run/src/dst {(msg.run, msg.src, msg.dst)}")
+        raise WireError("key_mismatch", f"key {shown(key, 160)} vs payload run/src/dst {(msg.run, msg.src, msg.dst)}")
     if msg.run != run:
         raise WireError("run_mismatch", f"message of run {msg.run!r}, this is run {run!r}")
     if msg.dst != me:

@@ -1,16 +1,20 @@
 """Eclipse Zenoh transport; the only module of lftrack that imports ``zenoh``.
 
 zenoh-python 1.10 has no asyncio API: callbacks run on zenoh-owned threads, so each one here
-only copies the bytes out of the sample and hands them to the owner's loop with
-``loop.call_soon_threadsafe``; handlers run on the loop thread.
+only copies the bytes out of the sample and hands them to the owner's loop (a bounded per-subscription queue,
+one ``loop.call_soon_threadsafe`` per burst, drained in slices: a flood of samples cannot starve the loop's
+timers); handlers run on the loop thread. A sample larger than
+``ZenohOptions.max_payload`` is not copied at all: the handler gets an
+:class:`~lftrack.transport.base.OversizePayload` (its size, no bytes), which every size check rejects.
 
 :data:`TUNED_CONFIG` (unless a config file is given): multicast scouting off (explicit
 endpoints only); gossip off, so each pair of peers has exactly the one link its explicit endpoints make
 (with gossip, peers also dial back, and after a partition heals the two half-sessions can merge into a
 dead one: eclipse-zenoh/zenoh#2806, seen here in 4 of 9 healed partitions);
-``scouting/delay`` 100 ms (``open()`` waits at most that for its connect
-endpoints); lease 2000 ms with 4 keep-alives per lease (a hung or cut-off peer is declared dead
-after 2 s instead of 10 s; a closed or killed one, TCP reset, at once); connect retry 250 ms
+listening on loopback only (``tcp/127.0.0.1:0`` for a peer; zenoh's default, ``tcp/[::]:0``, is every
+interface: give ``-l`` to be reachable from other machines); ``scouting/delay`` 100 ms (``open()`` waits at
+most that for its connect endpoints); lease 2000 ms with 4 keep-alives per lease (a hung or cut-off peer is
+declared dead after 2 s instead of 10 s; a closed or killed one, TCP reset, at once); connect retry 250 ms
 doubling to 1000 ms (a restarted peer is back within ~1 s); unicast open/accept timeouts
 2000 ms (a handshake with a hung peer is given up after 2 s instead of 10 s).
 ``ZENOH_RUNTIME`` defaults to :data:`DEFAULT_ZENOH_RUNTIME` (4 rx workers, zenoh's default
@@ -35,13 +39,15 @@ import os
 import socket
 import threading
 import weakref
+from collections import deque
 from collections.abc import Mapping
 from contextlib import suppress
 from dataclasses import dataclass, field
+from functools import partial
 from types import MappingProxyType
 from typing import Any, Literal
 
-from lftrack.transport.base import Handler, TokenHandler, TransportStatistics
+from lftrack.transport.base import Handler, OversizePayload, TokenHandler, TransportStatistics
 from lftrack.transport.errors import BrokenTransportError, ClosedTransportError
 from lftrack.transport.keys import validate_key_expr
 
@@ -51,6 +57,7 @@ os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_ZENOH_RUNTIME)
 import zenoh  # noqa: E402  (after ZENOH_RUNTIME is set)
 
 __all__ = [
+    "DEFAULT_MAX_PAYLOAD",
     "DEFAULT_ZENOH_RUNTIME",
     "TUNED_CONFIG",
     "ZenohOptions",
@@ -60,11 +67,16 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
+DRAIN_SLICE = 64  # samples delivered per loop callback before the loop gets to run its timers
+MAX_QUEUED = 1024  # samples waiting for the loop, per subscription; beyond, the oldest is dropped
+DEFAULT_MAX_PAYLOAD = 65536  # bytes: far above any lftrack payload (estimates <= 4096, starts <= 256)
+
 #: Config overrides applied on top of zenoh's defaults (see the module docstring), JSON5 values.
 TUNED_CONFIG: Mapping[str, str] = MappingProxyType(
     {
         "scouting/multicast/enabled": "false",
         "scouting/gossip/enabled": "false",
+        "listen/endpoints": '{"router": ["tcp/127.0.0.1:7447"], "peer": ["tcp/127.0.0.1:0"], "client": []}',
         "scouting/delay": "100",
         "transport/link/tx/lease": "2000",
         "transport/link/tx/keep_alive": "4",
@@ -100,6 +112,7 @@ class ZenohOptions:
     listen: list[str] = field(default_factory=list)  # -l/--listen, e.g. "tcp/0.0.0.0:7447"
     config_file: str | None = None  # -c/--config
     cfg: list[str] = field(default_factory=list)  # --cfg KEY:VALUE
+    max_payload: int = DEFAULT_MAX_PAYLOAD  # bytes: larger samples are not copied (OversizePayload)
 
     def build_config(self) -> zenoh.Config:
         """Build the zenoh config; raise ``ValueError`` on a bad mode, endpoint or entry."""
@@ -167,6 +180,47 @@ class _Resources:
             _log.debug("session close failed: %s", exc)
 
 
+class _Inbox:
+    """Samples of one subscription on their way to the loop: one wake-up per burst, drained in slices.
+
+    The zenoh thread appends under a lock and wakes the loop only if no drain is pending (one
+    ``call_soon_threadsafe`` per burst instead of one per sample); the loop delivers at most :data:`DRAIN_SLICE`
+    samples per callback and then yields (``call_soon``), so a flood cannot hold off its timers. Order is kept.
+    Bounded: beyond :data:`MAX_QUEUED` waiting samples the oldest is dropped (counted in :attr:`overflowed`), as
+    zenoh's own ``CongestionControl.DROP`` would: the data here is latest-value data.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, deliver: Any) -> None:
+        self._loop, self._deliver = loop, deliver
+        self._queue: deque[tuple[str, bytes]] = deque()
+        self._lock = threading.Lock()
+        self._scheduled = False
+        self.overflowed = 0
+
+    def push(self, key: str, data: bytes) -> None:  # zenoh thread
+        with self._lock:
+            if len(self._queue) >= MAX_QUEUED:
+                self._queue.popleft()
+                self.overflowed += 1
+            self._queue.append((key, data))
+            if self._scheduled:
+                return
+            self._scheduled = True
+        with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
+            self._loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:  # loop thread
+        queue, deliver = self._queue, self._deliver
+        with self._lock:
+            batch = [queue.popleft() for _ in range(min(DRAIN_SLICE, len(queue)))]
+            more = bool(queue)
+            self._scheduled = more
+        for key, data in batch:
+            deliver(key, data)
+        if more:
+            self._loop.call_soon(self._drain)
+
+
 _OPEN: weakref.WeakSet[ZenohTransport] = weakref.WeakSet()
 
 
@@ -186,13 +240,17 @@ threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
 class ZenohTransport:
     """A :class:`lftrack.transport.base.Transport` over one zenoh session, delivering on ``loop``."""
 
-    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *,
+                 max_payload: int = DEFAULT_MAX_PAYLOAD) -> None:
         """Wrap an open session (use :meth:`open`); the transport owns and closes it."""
-        self._loop = loop
+        if isinstance(max_payload, bool) or not isinstance(max_payload, int) or max_payload < 0:
+            raise ValueError(f"max_payload must be an int >= 0, got {max_payload!r}")
+        self._loop, self._max_payload = loop, max_payload
         self._res = _Resources(session)
         self._finalizer = weakref.finalize(self, self._res.release)
         self._closed = False
         self._published = self._delivered = self._bytes_out = self._bytes_in = 0
+        self._inboxes: list[_Inbox] = []
         _OPEN.add(self)
 
     @classmethod
@@ -203,7 +261,7 @@ class ZenohTransport:
             session = zenoh.open(config)
         except zenoh.ZError as exc:
             raise BrokenTransportError(f"cannot open zenoh session ({options}): {exc}") from None
-        return cls(session, loop)
+        return cls(session, loop, max_payload=options.max_payload)
 
     @property
     def closed(self) -> bool:
@@ -239,12 +297,16 @@ class ZenohTransport:
         """Call ``handler(key, payload)`` on the loop for every sample matching ``key_expr``."""
         self._check_open("subscribe")
         validate_key_expr(key_expr)
-        loop, deliver, put = self._loop, self._deliver, zenoh.SampleKind.PUT
+        put, limit = zenoh.SampleKind.PUT, self._max_payload
+        inbox = _Inbox(self._loop, partial(self._deliver, handler))
+        self._inboxes.append(inbox)
+        push = inbox.push
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: copy out and hop, nothing else
             if sample.kind == put:
-                with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
-                    loop.call_soon_threadsafe(deliver, handler, str(sample.key_expr), sample.payload.to_bytes())
+                payload = sample.payload
+                size = len(payload)  # before copying: an oversize payload is never copied
+                push(str(sample.key_expr), payload.to_bytes() if size <= limit else OversizePayload(size))
 
         self._declare(lambda: self._res.session.declare_subscriber(key_expr, on_sample), key_expr)
 
@@ -279,7 +341,8 @@ class ZenohTransport:
 
     def statistics(self) -> TransportStatistics:
         """Snapshot of the counters."""
-        return TransportStatistics(self._published, self._delivered, self._bytes_out, self._bytes_in)
+        return TransportStatistics(self._published, self._delivered, self._bytes_out, self._bytes_in,
+                                   sum(inbox.overflowed for inbox in self._inboxes))
 
     def close(self) -> None:
         """Undeclare everything and close the session; safe to call again."""

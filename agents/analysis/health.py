@@ -24,6 +24,10 @@ Warnings (``code``: rule; thresholds are the module constants):
     an agent started fewer than :data:`ON_TIME_MIN` of its tick slots on time (missed slots count as late).
 ``late_substeps``
     an agent's late sub-steps (``stats`` counter ``late_steps``) exceed :data:`LATE_SUBSTEPS_MAX` of its ticks.
+``under_attack``
+    the agents refused messages (``metrics["security"]["under_attack"]``, from
+    :func:`~lftrack.agents.runtime.results.security_summary`): forged traffic, agents of another run on the same
+    network, or a run gone unstable; the numbers of the run include the effect.
 """
 
 from __future__ import annotations
@@ -238,11 +242,27 @@ def assess(ts: Mapping[str, np.ndarray], metrics: Mapping[str, Any], meta: Mappi
         if per_tick is not None and per_tick > LATE_SUBSTEPS_MAX:
             warn("late_substeps", f"{agent}: {a['late_substeps']} late sub-steps in {a['ticks']} ticks "
                                   f"({100 * per_tick:.1f}% > {100 * LATE_SUBSTEPS_MAX:g}%)")
+    attack = _attack(metrics.get("security"))
+    if attack:
+        warn("under_attack", attack)
     return {"window_s": window, "tracking_steady_max": steady, "missing": missing, "d_growth": growth, "timing": timing,
             "baseline": base, "warnings": warnings, "status": "warnings" if warnings else "ok",
             "thresholds": {"d_rate_per_s": D_RATE_WARN, "d_deceleration": D_DECELERATION,
                            "on_time_min": ON_TIME_MIN, "late_substeps_max": LATE_SUBSTEPS_MAX,
                            "baseline_ratio_max": 1.0}}
+
+
+def _attack(sec: Mapping[str, Any] | None) -> str | None:
+    """The ``under_attack`` message: what was refused, by reason (starts apart), and samples dropped unread."""
+    if not isinstance(sec, Mapping) or not sec.get("under_attack"):
+        return None
+    reasons = {**sec.get("rejected", {}), **{f"start: {k}": v for k, v in sec.get("control_rejected", {}).items()}}
+    text = f"{sec.get('rejected_total', 0)} message(s) refused"
+    text += " (" + ", ".join(f"{k} {v}" for k, v in reasons.items()) + ")" if reasons else ""
+    if sec.get("overflowed"):
+        text += f"; {sec['overflowed']} sample(s) dropped unread by agents that fell behind"
+    return (f"this run was under attack (or shared its network with other agents, or went unstable): {text}; "
+            "see the Security section, the numbers of this run include the effect")
 
 
 def _baseline(ts: Mapping[str, np.ndarray], meta: Mapping[str, Any], baseline: Mapping[str, np.ndarray] | None,

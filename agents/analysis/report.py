@@ -1,5 +1,5 @@
 """A run's ``report.md``: health and warnings first, then the run, parameters (paper-given and assumed), the
-metrics table, the faults injected and the figures; one function per section."""
+metrics table, the faults injected, the traffic refused and the figures; one function per section."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from typing import Any
 from ._common import atomic_open, to_jsonable
 
 __all__ = ["figures_section", "health_section", "metrics_section", "parameters_section", "run_section",
-           "summary_table", "write_report"]
+           "security_section", "summary_table", "write_report"]
 
 _FIGURE_ORDER = ("figure3.png", "figure4.png")
 _TAIL_FIGURES = ("adaptive_gain.png", "errors.png", "tail.png", "paths_xy.png", "graph.png")
@@ -188,6 +188,28 @@ def figures_section(out: Path) -> str:
     return "\n".join(_figure_lines(out))
 
 
+def security_section(metrics: Mapping[str, Any]) -> str | None:
+    """The ``Security`` section of a distributed run (``metrics["security"]``): what the agents refused.
+
+    By reason (estimates, starts), per link, and the samples dropped unread; refused traffic is kept apart from
+    the links' genuine sent/received/lost counts. The ``under_attack`` health warning points here."""
+    sec = metrics.get("security")
+    if not isinstance(sec, Mapping):
+        return None
+    if not sec.get("under_attack"):
+        dropped = sec.get("overflowed", 0)
+        return ("Nothing refused: every message the agents received was well formed, addressed to them, on time "
+                "and in bounds." + (f" {dropped} samples were dropped unread by agents that fell behind." if dropped
+                                    else ""))
+    lines = [f"- estimate messages refused, by reason: {sec.get('rejected') or 'none'}",
+             f"- start messages refused, by reason: {sec.get('control_rejected') or 'none'}",
+             "- samples dropped unread (an agent fell behind: a flood, or a loaded machine): "
+             f"{sec.get('overflowed', 0)}"]
+    lines += [f"- {link}: {reasons}" for link, reasons in sec.get("by_link", {}).items()]
+    lines.append("Refused traffic is not in the links' sent/received/lost counts: those are the genuine messages.")
+    return "\n".join(lines)
+
+
 def write_report(
     out_dir: str | os.PathLike[str],
     metrics: Mapping[str, Any],
@@ -199,8 +221,9 @@ def write_report(
     Sections, each made by its own function: ``Health`` (:func:`health_section`, first: the warnings),
     ``Run``, ``Parameters`` (``meta["params"]``, with ``meta["assumed"]`` marking the values the paper leaves
     open: an entry is a note on a param, a value, or ``{"value", "reason"}``), ``Metrics`` (:func:`summary_table`),
-    ``Faults`` (distributed runs: :func:`~lftrack.agents.analysis.faults.faults_section`), ``Figures`` (links to
-    the PNGs already in ``out_dir``), then ``extra_sections`` (title -> Markdown body) in order.
+    ``Faults`` (distributed runs: :func:`~lftrack.agents.analysis.faults.faults_section`), ``Security``
+    (distributed runs: :func:`security_section`), ``Figures`` (links to the PNGs already in ``out_dir``), then
+    ``extra_sections`` (title -> Markdown body) in order.
     """
     from .faults import faults_section
 
@@ -212,6 +235,7 @@ def write_report(
         "Parameters": parameters_section(meta),
         "Metrics": metrics_section(metrics),
         "Faults": faults_section(meta, out),
+        "Security": security_section(metrics),
         "Figures": figures_section(out),
         **(extra_sections or {}),
     }

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from lftrack.agents.runtime.agent import AgentCore
+from lftrack.agents.runtime.guard import MessageGuard
 from lftrack.agents.runtime.shell import AgentShell
 from lftrack.transport import keys
 from lftrack.transport.faults import Crash, FaultInjector, FaultModel, FaultyTransport
@@ -75,13 +76,13 @@ class VirtualAgent:
     def __init__(self, core: AgentCore, *, run: str, rate: float, jitter: float, duration: float,
                  offset: float, rng: np.random.Generator, sched: VirtualScheduler, bus: MemoryBus,
                  model: FaultModel, injector: FaultInjector,
-                 report: Callable[[dict[str, Any]], None] | None = None) -> None:
+                 report: Callable[[dict[str, Any]], None] | None = None, guard: MessageGuard | None = None) -> None:
         self.id, self.core, self.run, self.rate = core.id, core, run, rate
         self.jitter, self.duration, self.offset, self.rng = jitter, duration, offset, rng
         self.sched, self.bus, self.model, self.injector = sched, bus, model, injector
         self.report = report or (lambda event: None)  # run-wide fault events (crash, restart)
         self.records: list[dict[str, Any]] = []
-        self.shell = AgentShell(core, run=run, record=self.records.append)
+        self.shell = AgentShell(core, run=run, record=self.records.append, guard=guard)
         self.k, self.up = 0, False
         self._epoch = 0  # bumped on every stop, so a tick scheduled before a crash never fires after it
         self.transport: FaultyTransport | None = None

@@ -22,6 +22,7 @@ import logging
 import math
 import shutil
 import time
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,6 @@ from lftrack.agents.runtime.launch import interruptible
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.scenarios import Scenario
 from lftrack.transport.keys import control_key
-from lftrack.transport.wire import StartMessage, encode_start
 
 __all__ = ["CollectOptions", "RejoiningCoordinator", "collect_to_dir", "read_segments", "tracking_errors",
            "tracks_within"]
@@ -46,6 +46,7 @@ _log = logging.getLogger("lftrack.collect")
 #: A telemetry segment starts with the agent's ``start`` event; its packed head, after the map header.
 _START_MARK = b"".join(msgpack.packb(v) for v in ("k", "event", "t", 0.0, "what", "start"))
 SETTLE_S = 15.0  # wall seconds to wait after the end for every agent to stop (and flush its telemetry)
+TOKEN_LOG_INTERVAL_S = 1.0  # wall seconds between two log lines about one agent's liveliness
 
 
 @dataclass(frozen=True)
@@ -57,15 +58,19 @@ class CollectOptions:
     duration: float | None = None  # default: the scenario's
     presence_timeout: float = 60.0
     require_tracking: float | None = None  # bound on every follower's tail max |x_i - x0|; None: no check
+    start_token: bytes | None = None  # the run's start token (LFTRACK_START_TOKEN): starts are signed with it
 
 
 class RejoiningCoordinator(Coordinator):
     """A :class:`Coordinator` that logs token changes and re-sends the start to agents that come back."""
 
-    def __init__(self, transport: Any, run: str, agents: list[str], *, speed: float, duration: float) -> None:
+    def __init__(self, transport: Any, run: str, agents: list[str], *, speed: float, duration: float,
+                 start_token: bytes | None = None) -> None:
         self.resent: list[dict[str, Any]] = []  # {"t", "agent"}: start re-sent after the agent reappeared
         self._pending: dict[str, int] = {}  # agent -> start messages still to send
-        super().__init__(transport, run, agents, speed=speed, duration=duration)
+        self._logged: dict[str, float] = {}  # agent -> monotonic time of its last logged token change
+        self._quiet: Counter[str] = Counter()  # agent -> token changes not logged since
+        super().__init__(transport, run, agents, speed=speed, duration=duration, start_token=start_token)
 
     def _on_token(self, key: str, alive: bool) -> None:
         before = len(self.events)
@@ -73,8 +78,14 @@ class RejoiningCoordinator(Coordinator):
         if len(self.events) == before:
             return
         event = self.events[-1]
-        t = event["t"]
-        _log.info("%s %s%s", event["agent"], event["what"], "" if t is None else f" at t = {t:.2f} s")
+        t, agent = event["t"], event["agent"]
+        now = time.monotonic()
+        if now - self._logged.get(agent, -math.inf) >= TOKEN_LOG_INTERVAL_S:  # a flapping token: one line a second
+            more = f" ({self._quiet[agent]} more changes since the last line)" if self._quiet[agent] else ""
+            _log.info("%s %s%s%s", agent, event["what"], "" if t is None else f" at t = {t:.2f} s", more)
+            self._logged[agent], self._quiet[agent] = now, 0
+        else:
+            self._quiet[agent] += 1
         if alive and t is not None and t < self.duration:  # back after the start was handed out
             self._pending[event["agent"]] = START_REPEATS
 
@@ -87,7 +98,7 @@ class RejoiningCoordinator(Coordinator):
                 _log.info("run %s: t0 = %.6f, ends at t = %g s (wall %.3f)", self.run, self.t0, self.duration,
                           self.t0 + self.duration / self.speed)
             if self.t0 is not None and self._pending:
-                payload = encode_start(StartMessage(self.t0, self.duration, self.speed))
+                payload = self.start_payload()
                 for agent, left in list(self._pending.items()):
                     if left == START_REPEATS:
                         self.resent.append({"t": self.speed * (time.time() - self.t0), "agent": agent})
@@ -211,7 +222,8 @@ async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: A
 
     transport = ZenohTransport.open(zenoh_options, asyncio.get_running_loop())
     try:
-        coordinator = RejoiningCoordinator(transport, opts.run, scenario.agent_ids, speed=speed, duration=duration)
+        coordinator = RejoiningCoordinator(transport, opts.run, scenario.agent_ids, speed=speed, duration=duration,
+                                           start_token=opts.start_token)
         started = time.monotonic()
         await coordinator.wait_present(opts.presence_timeout)
         presence_s = time.monotonic() - started
@@ -224,7 +236,8 @@ async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: A
     finally:
         transport.close()
     return {"presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
-            "start_resent": coordinator.resent, "not_stopped": still}
+            "start_resent": coordinator.resent, "not_stopped": still, "events_dropped": coordinator.events_dropped,
+            "signed": opts.start_token is not None}
 
 
 def _load_telemetry(folder: Path, agents: list[str], t0: float) -> tuple[dict[str, list[dict[str, Any]]],

@@ -33,11 +33,13 @@ def _number(value: float) -> str:
 def agent_command(scenario_source: str, agent_id: str, *, run: str, out: str | Path, listen: Sequence[str] = (),
                   connect: Sequence[str] = (), speed: float | None = None, duration: float | None = None,
                   start_timeout: float | None = None, cfg: Sequence[str] = (), mode: str | None = None,
+                  config: str | None = None, secure: str | Path | None = None,
                   extra: Sequence[str] = ()) -> list[str]:
     """``["agent", "--scenario", scenario_source, "--id", agent_id, ...]``: the ``lftrack`` arguments of one agent.
 
     ``out`` is its telemetry folder; ``listen``/``connect`` zenoh endpoints (``-l``/``-e``, one flag each),
-    ``cfg`` zenoh ``KEY:VALUE`` entries, ``mode`` ``peer`` or ``client``; ``speed``, ``duration`` and
+    ``cfg`` zenoh ``KEY:VALUE`` entries, ``mode`` ``peer`` or ``client``, ``config`` a zenoh configuration file
+    (``-c``), ``secure`` a certificate folder of ``lftrack certs`` (``--secure``); ``speed``, ``duration`` and
     ``start_timeout`` are left to the agent's defaults when ``None``; ``extra`` is appended as is.
     """
     for name, value in (("scenario_source", scenario_source), ("agent_id", agent_id), ("run", run)):
@@ -48,6 +50,10 @@ def agent_command(scenario_source: str, agent_id: str, *, run: str, out: str | P
         args += ["--start-timeout", _number(start_timeout)]
     if mode is not None:
         args += ["--mode", mode]
+    if config is not None:
+        args += ["-c", str(config)]
+    if secure is not None:
+        args += ["--secure", str(secure)]
     for flag, values in (("-l", listen), ("-e", connect), ("--cfg", cfg)):
         if isinstance(values, str):
             raise TypeError(f"{flag}: expected a sequence of strings, got the string {values!r}")

@@ -3,23 +3,33 @@
 The launcher spawns the agents *before* it opens its own Zenoh session (no fork after open), waits
 until every agent's liveliness token is present, hands out ``t0``, shows progress, stops the agents
 (SIGTERM, then SIGKILL for any that hang), merges their telemetry and writes the run directory.
-No router, no configuration: each agent listens on a free loopback port and connects to its neighbours.
+No router: each agent listens on a free loopback port and connects to its neighbours; the launcher's own session
+only dials (it listens nowhere). Every run gets a fresh run id (:func:`~lftrack.transport.keys.new_run_id`)
+unless one is given, and a fresh start token, handed to the agents in their environment
+(:data:`~lftrack.agents.runtime.process.START_TOKEN_ENV`, not on the command line, which every local user can
+read): the agents take no start but the launcher's. A zenoh configuration file and ``--cfg`` entries, if given,
+apply to the launcher and to every agent (after the endpoints the launcher sets).
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
+import secrets
 import signal
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
 from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
+from lftrack.agents.runtime.process import START_TOKEN_ENV
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.scenarios import Scenario
+from lftrack.transport import keys
 
 __all__ = ["PresenceTimeout", "interruptible", "launch", "mesh", "run_to_dir"]
 
@@ -39,14 +49,19 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
 
 
 async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
-                 speed: float, duration: float, seed: int) -> asyncio.subprocess.Process:
+                 speed: float, duration: float, seed: int = 0, start_token: bytes | None = None,
+                 config: str | None = None, cfg: Sequence[str] = (),
+                 secure: Path | None = None) -> asyncio.subprocess.Process:
     log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
     args = python_command(agent_command(str(source), agent, run=run, out=out / "agents", listen=[listen],
-                                        connect=connect, speed=speed, duration=duration,
-                                        extra=["--seed", str(seed)] if seed else ()))
+                                        connect=connect, speed=speed, duration=duration, config=config, cfg=cfg,
+                                        secure=secure, extra=["--seed", str(seed)] if seed else ()))
+    env = {k: v for k, v in os.environ.items() if k != START_TOKEN_ENV}
+    if start_token is not None:
+        env[START_TOKEN_ENV] = start_token.decode()
     try:
         return await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
-                                                    stderr=asyncio.subprocess.STDOUT, start_new_session=True)
+                                                    stderr=asyncio.subprocess.STDOUT, start_new_session=True, env=env)
     finally:
         log.close()
 
@@ -72,24 +87,45 @@ async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float) 
     return {a: p.returncode for a, p in procs.items()}
 
 
+def new_start_token() -> bytes:
+    """A fresh start token: 32 random bytes, URL-safe text (it travels in an environment variable)."""
+    return secrets.token_urlsafe(32).encode()
+
+
 async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float, seed: int = 0,
-                 presence_timeout: float = 60.0) -> dict[str, Any]:
-    """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events)."""
+                 presence_timeout: float = 60.0, config: str | None = None, cfg: Sequence[str] = (),
+                 secure: bool = False) -> dict[str, Any]:
+    """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events).
+
+    ``secure``: a fresh CA and certificates in ``out/secure`` (:mod:`lftrack.agents.secure`), TLS endpoints, mutual
+    TLS and the run's access control on every session, the launcher's as the coordinator."""
     from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
     source = agent_scenario_file(scenario, out / "agents")  # the scenario as it is, also if built in Python
     endpoints = {a: free_tcp_endpoint() for a in scenario.agent_ids}
+    certs: Path | None = None
+    launcher_cfg = ["listen/endpoints:[]", *cfg]  # the launcher only dials
+    if secure:
+        from lftrack.agents.secure import COORDINATOR, secure_cfg, tls_endpoint, write_certs
+
+        certs = write_certs(scenario, out / "secure", run=run)
+        endpoints = {a: tls_endpoint(e) for a, e in endpoints.items()}
+        launcher_cfg += secure_cfg(certs, COORDINATOR, run=run)
     dials = mesh(scenario, endpoints)
+    token = new_start_token()
     procs: dict[str, asyncio.subprocess.Process] = {}
     try:
         for agent in scenario.agent_ids:
             procs[agent] = await _spawn(source, agent, run=run, listen=endpoints[agent], connect=dials[agent],
-                                        out=out, speed=speed, duration=duration, seed=seed)
+                                        out=out, speed=speed, duration=duration, seed=seed, start_token=token,
+                                        config=config, cfg=cfg, secure=certs)
         loop = asyncio.get_running_loop()
-        transport = ZenohTransport.open(ZenohOptions(connect=list(endpoints.values())), loop)
+        options = ZenohOptions(connect=list(endpoints.values()), config_file=config, cfg=launcher_cfg)
+        transport = ZenohTransport.open(options, loop)
         try:
-            coordinator = Coordinator(transport, run, scenario.agent_ids, speed=speed, duration=duration)
+            coordinator = Coordinator(transport, run, scenario.agent_ids, speed=speed, duration=duration,
+                                      start_token=token)
             started = time.monotonic()
             await coordinator.wait_present(presence_timeout, procs)
             presence_s = time.monotonic() - started
@@ -97,24 +133,29 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
             codes = await _stop_all(procs, grace=10.0)  # agents end by themselves; the coordinator stays up
         finally:
             transport.close()
-        return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0}
+        return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
+                "data_run": keys.data_run_id(run, coordinator.t0), "signed": True, "secure": secure}
     except BaseException:
         await _stop_all(procs, grace=0.0)
         raise
 
 
 def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, duration: float | None = None,
-               run: str | None = None, seed: int = 0) -> dict[str, Any]:
+               run: str | None = None, seed: int = 0, config: str | None = None, cfg: Sequence[str] = (),
+               secure: bool = False) -> dict[str, Any]:
     """``lftrack run``: launch, then write the run directory. Returns the metrics.
 
-    ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs."""
+    ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs;
+    ``run`` is the run id (default a fresh one); ``config`` and ``cfg`` are zenoh settings for every session;
+    ``secure`` runs it with mutual TLS and access control (:func:`launch`)."""
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
-    run = run or f"run{int(time.time() * 1000) % 10**9}"
+    run = keys.validate_run_id(run) if run is not None else keys.new_run_id()
     require_fresh_telemetry(out)
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
-        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed)))
+        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed,
+                                                config=config, cfg=cfg, secure=secure)))
         failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
         if failed:
             raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"

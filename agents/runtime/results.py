@@ -26,7 +26,7 @@ from lftrack.scenarios import Scenario, network_spec
 from lftrack.transport.faults import FaultModel
 
 __all__ = ["RunAnalysis", "analyse_run", "baseline_reference", "ideal_reference", "ideal_summary", "ideal_tick",
-           "merge_run", "network_statistics", "write_distributed_run"]
+           "merge_run", "network_statistics", "security_summary", "write_distributed_run"]
 
 Records = Mapping[str, list[dict[str, Any]]]
 """Per agent id: its telemetry records (``tick``, ``event`` and ``stats``), as written by the agents."""
@@ -53,18 +53,35 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
 
 def _summed_stats(records: list[dict[str, Any]]) -> dict[str, Any]:
     total: dict[str, Any] = {"sent": {}, "received": {}, "rejected": {}, "missed": 0, "stale": 0, "overwritten": 0,
-                             "expired": 0, "late_steps": 0}
-    for rec in (r for r in records if r.get("k") == "stats"):
+                             "expired": 0, "late_steps": 0, "rejected_from": {}, "control_rejected": {},
+                             "overflowed": 0}
+    for rec in records:
+        if rec.get("k") == "event" and rec.get("what") == "control_rejected":
+            for reason, n in rec.get("rejected", {}).items():
+                total["control_rejected"][reason] = total["control_rejected"].get(reason, 0) + n
+        elif rec.get("k") == "event" and rec.get("what") == "overflowed":
+            total["overflowed"] += rec.get("dropped", 0)
+        if rec.get("k") != "stats":
+            continue
         for name in ("sent", "received", "rejected"):
             for key, n in rec.get(name, {}).items():
                 total[name][key] = total[name].get(key, 0) + n
         for name in ("missed", "stale", "overwritten", "expired", "late_steps"):
             total[name] += rec.get(name, 0)
+        for src, reasons in rec.get("rejected_from", {}).items():
+            mine = total["rejected_from"].setdefault(src, {})
+            for reason, n in reasons.items():
+                mine[reason] = mine.get(reason, 0) + n
     return total
 
 
 def network_statistics(records: Records, rates: Mapping[str, float], speed: float) -> dict[str, Any]:
-    """Messages per link, rejections by reason, message age at use, tick period achieved and missed ticks."""
+    """Messages per link, rejections by reason, message age at use, tick period achieved and missed ticks.
+
+    Per link ``src->dst``: ``sent``, ``received`` (kept), ``lost`` (sent but not kept: the network's) and, apart
+    from those, ``rejected`` by reason: what arrived on the link's key and was refused (forged or broken traffic
+    is never counted as sent, so it never hides as loss). Refusals on a key whose sender is not one of the
+    receiver's are counted on ``other->dst``."""
     agents: dict[str, Any] = {}
     links: dict[str, dict[str, int]] = {}
     ages: list[float] = []
@@ -93,6 +110,8 @@ def network_statistics(records: Records, rates: Mapping[str, float], speed: floa
             "stale": stats.get("stale", 0),
             "overwritten": stats.get("overwritten", 0),
             "expired": stats.get("expired", 0),  # values dropped for age (runtime.max_age)
+            "control_rejected": stats["control_rejected"],  # start messages refused, by reason
+            "overflowed": stats["overflowed"],  # received but dropped unread: the agent fell behind a flood
             "message_age_s": _quantiles(agent_ages),
             "events": [r for r in recs if r.get("k") == "event"],
         }
@@ -100,9 +119,39 @@ def network_statistics(records: Records, rates: Mapping[str, float], speed: floa
             links.setdefault(f"{agent}->{dst}", {"sent": 0, "received": 0})["sent"] = n
         for src, n in stats.get("received", {}).items():
             links.setdefault(f"{src}->{agent}", {"sent": 0, "received": 0})["received"] = n
+        for src, reasons in stats["rejected_from"].items():
+            links.setdefault(f"{src}->{agent}", {"sent": 0, "received": 0})["rejected"] = dict(reasons)
     for link in links.values():
         link["lost"] = max(link["sent"] - link["received"], 0)
+        link.setdefault("rejected", {})
     return {"agents": agents, "links": dict(sorted(links.items())), "message_age_s": _quantiles(ages)}
+
+
+def security_summary(network: Mapping[str, Any]) -> dict[str, Any]:
+    """``metrics["security"]``: what the agents refused, and whether the run was under attack.
+
+    ``rejected``: estimate messages refused, by reason, over all agents; ``control_rejected``: start messages
+    refused (``unauthorised`` and the decode reasons); ``overflowed``: samples dropped unread because an agent
+    fell behind (a flood); ``by_link``: the links (``src->dst``, ``other->dst``) with refusals, by reason.
+    ``under_attack``: something was refused. A run of lftrack's own agents refuses nothing (every genuine
+    message is well formed, addressed, in bounds, on time), so any refusal means forged traffic, agents of
+    different runs or versions on one network, or a run gone unstable (its estimates beyond the plausibility
+    bound: seen on a machine so overloaded that ticks came seconds late): in any case not the run the numbers
+    would suggest. ``overflowed`` alone is not evidence of an attack (an overloaded agent drops samples too).
+    """
+    rejected: dict[str, int] = {}
+    control: dict[str, int] = {}
+    overflowed = 0
+    for a in network["agents"].values():
+        for target, counts in ((rejected, a.get("rejected", {})), (control, a.get("control_rejected", {}))):
+            for reason, n in counts.items():
+                target[reason] = target.get(reason, 0) + n
+        overflowed += a.get("overflowed", 0)
+    by_link = {link: dict(c["rejected"]) for link, c in network["links"].items() if c.get("rejected")}
+    total = sum(rejected.values()) + sum(control.values())
+    return {"under_attack": bool(total), "rejected_total": total,
+            "rejected": dict(sorted(rejected.items())), "control_rejected": dict(sorted(control.items())),
+            "overflowed": overflowed, "by_link": by_link}
 
 
 def ideal_reference(scenario: Scenario, duration: float) -> dict[str, np.ndarray]:
@@ -191,6 +240,7 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
     metrics["deviation_from_ideal"] = deviation_from_ideal(merged, reference)
     rates = {a: scenario.runtime.rate_of(a) for a in records}
     metrics["network"] = network_statistics(records, rates, speed or scenario.runtime.speed)
+    metrics["security"] = security_summary(metrics["network"])
     metrics["ideal"] = ideal_summary(scenario, reference)
     base = baseline if baseline is not None else baseline_reference(scenario, duration)
     metrics["health"] = assess(merged, metrics, meta, baseline=base)

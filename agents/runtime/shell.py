@@ -1,10 +1,11 @@
 """The sans-IO agent shell: everything an agent does between its core and the world, for any clock.
 
-:class:`AgentShell` owns inbox handling (decode, envelope check, the core's field check), rejection counting
-(rate-limited logging), ticks (publish every message, count it, write the tick record), divergence (an event,
-then the agent stops) and the ``stats`` record. It never sleeps, reads a clock or opens a socket: a clock
-drives it — the asyncio loop of :mod:`~lftrack.agents.runtime.loop` in real time, the discrete-event
-scheduler of :mod:`~lftrack.agents.runtime._virtual_agent` in virtual time — passing in the time and a
+:class:`AgentShell` owns inbox handling (decode, envelope check, the guard's stamp and value bounds, the core's
+field check), rejection counting per reason and per link (rate-limited logging), ticks (publish every message,
+count it, write the tick record), divergence (an event, then the agent stops) and the ``stats`` record. It never
+sleeps, reads a clock or opens a socket: a clock drives it — the asyncio loop of
+:mod:`~lftrack.agents.runtime.loop` in real time, the discrete-event scheduler of
+:mod:`~lftrack.agents.runtime._virtual_agent` in virtual time — passing in the time and a
 ``publish`` function.
 """
 
@@ -17,6 +18,7 @@ from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 from lftrack.agents.runtime.agent import AgentCore, DivergedError
+from lftrack.agents.runtime.guard import MessageGuard
 from lftrack.agents.runtime.telemetry import tick_record
 from lftrack.transport import keys
 from lftrack.transport.errors import WireError
@@ -42,6 +44,8 @@ class ShellStatistics(NamedTuple):
     overwritten: int  # the core's: replaced before a tick used them
     expired: int  # the core's: dropped for age
     late_steps: int  # the core's: sub-steps of ticks that came more than LATE_AFTER periods after the last
+    rejected_from: Mapping[str, Mapping[str, int]]  # refused, per claimed sender (the key's; "other" if not a
+    #                                                 sender of this agent), per reason
 
 
 class RejectLog:
@@ -63,17 +67,23 @@ class RejectLog:
 
 
 class AgentShell:
-    """One agent of ``run`` around ``core``; ``record`` receives every telemetry record it makes."""
+    """One agent of ``run`` around ``core``; ``record`` receives every telemetry record it makes.
+
+    ``guard`` bounds stamps and values of what it accepts (:func:`~lftrack.agents.runtime.guard.guard_for` of the
+    scenario; without one, :class:`~lftrack.agents.runtime.guard.MessageGuard`'s generic defaults)."""
 
     def __init__(self, core: AgentCore, *, run: str, record: Record,
-                 reject_log: Callable[[WireError, str], None] | None = None) -> None:
+                 reject_log: Callable[[WireError, str], None] | None = None,
+                 guard: MessageGuard | None = None) -> None:
         self.core, self.run, self.record = core, run, record
+        self.guard = guard or MessageGuard()
         self.id = core.id
         self._keys = {dst: keys.data_key(run, core.id, dst) for dst in core.targets}
         self._reject_log = reject_log or (lambda exc, key: None)
         self._sent: Counter[str] = Counter()
         self._received: Counter[str] = Counter()
         self._rejected: Counter[str] = Counter()
+        self._rejected_from: dict[str, Counter[str]] = {}
         self._ticks = self._missed = 0
         self.diverged = False
         self.last_t = 0.0  # time of the last tick
@@ -87,13 +97,21 @@ class AgentShell:
         try:
             msg = decode(payload)
             check_envelope(msg, key=key, run=self.run, me=self.id, neighbours=self.core.senders)
+            self.guard.check(msg, now)
             kept = self.core.on_message(msg, now)
         except WireError as exc:
             self._rejected[exc.reason] += 1
+            self._count_link(key, exc.reason)
             self._reject_log(exc, key)
             return
         if kept:
             self._received[msg.src] += 1
+
+    def _count_link(self, key: str, reason: str) -> None:
+        """Count a refusal on the link the key claims (bounded: senders of this agent, else ``"other"``)."""
+        parts = key.split("/", 4)
+        src = parts[2] if len(parts) == 4 and parts[2] in self.core.senders else "other"
+        self._rejected_from.setdefault(src, Counter())[reason] += 1
 
     def tick(self, now: float, publish: Publish, *, late: float = 0.0) -> bool:
         """One tick at ``now``: publish its messages, write its record. False once the agent has diverged."""
@@ -126,7 +144,8 @@ class AgentShell:
     def statistics(self) -> ShellStatistics:
         core = self.core.statistics()
         return ShellStatistics(dict(self._sent), dict(self._received), dict(self._rejected), self._ticks,
-                               self._missed, core.stale, core.overwritten, core.expired, core.late_steps)
+                               self._missed, core.stale, core.overwritten, core.expired, core.late_steps,
+                               {src: dict(n) for src, n in self._rejected_from.items()})
 
     def stats_record(self, t: float | None = None, **extra: Any) -> dict[str, Any]:
         """The ``stats`` telemetry record (the fields of :class:`ShellStatistics`)."""

@@ -28,6 +28,7 @@ from lftrack.agents.progress import Progress
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
 from lftrack.agents.runtime._virtual_agent import VirtualAgent, VirtualScheduler
 from lftrack.agents.runtime.agent import cores_for
+from lftrack.agents.runtime.guard import guard_for
 from lftrack.agents.runtime.results import analyse_run, write_distributed_run
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.scenarios import Scenario, network_spec
@@ -78,10 +79,11 @@ def simulate_virtual(scenario: Scenario, *, run_id: str = "virtual", seed: int =
     link_seed = fault_seed(seed, model)
     injector = FaultInjector(model, seed=link_seed, clock=sched.now, events=events.append)
     rt = scenario.runtime
+    guard = guard_for(scenario, duration, model)
     agents = {
         a: VirtualAgent(core, run=run_id, rate=rt.rate_of(a), jitter=rt.jitter, duration=duration,
                         offset=model.clock_offset(a), rng=np.random.default_rng(np.random.SeedSequence([seed, 0, i])),
-                        sched=sched, bus=bus, model=model, injector=injector, report=events.append)
+                        sched=sched, bus=bus, model=model, injector=injector, report=events.append, guard=guard)
         for i, (a, core) in enumerate(cores_for(scenario, run_id).items())}
     for agent in agents.values():
         agent.start()

@@ -31,15 +31,16 @@ async def test_non_neighbour_key_mismatch_and_garbage_are_rejected(tmp_path: Pat
          "--speed", repr(speed)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         transport = ZenohTransport.open(ZenohOptions(connect=[endpoint]), asyncio.get_running_loop())
+        run = keys.data_run_id(RUN, t0)  # the estimate streams of the agent's start
         try:
             await asyncio.sleep(max(0.0, t0 + 0.5 - time.time()))  # the agent is ticking
             value = {"u0_hat": np.zeros(1), "x0_hat": np.zeros(1)}
             for seq in range(5):
                 # f4 is not a neighbour of f2 (ring 1-2-3-4-5)
-                transport.publish(keys.data_key(RUN, "f4", "f2"), encode(Message(RUN, "f4", "f2", seq, 0.0, value)))
+                transport.publish(keys.data_key(run, "f4", "f2"), encode(Message(run, "f4", "f2", seq, 0.0, value)))
                 # the key says f3, the payload says f1
-                transport.publish(keys.data_key(RUN, "f3", "f2"), encode(Message(RUN, "f1", "f2", seq, 0.0, value)))
-                transport.publish(keys.data_key(RUN, "f1", "f2"), b"\xc1garbage" * seq)
+                transport.publish(keys.data_key(run, "f3", "f2"), encode(Message(run, "f1", "f2", seq, 0.0, value)))
+                transport.publish(keys.data_key(run, "f1", "f2"), b"\xc1garbage" * seq)
                 await asyncio.sleep(0.05)
         finally:
             transport.close()

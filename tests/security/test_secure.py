@@ -1,0 +1,185 @@
+"""Secure runs: a per-run CA and one certificate per agent (lftrack certs), access control from the graph, and
+``lftrack run --secure`` against outsiders (no certificate, another CA's) and a forging insider (a stolen f2).
+
+Not covered by the access control: a peer that keeps opening TLS connections makes every agent do handshakes.
+With the outsiders retrying every 100 ms, three attacked secure runs tracked 2.1-2.9x virtual time (load 6-8);
+with zenoh's default retry (1 s, doubling), as below, 2.3x, against 1.4x unattacked: whether the handshakes or
+the load made the difference was not separated here."""
+
+from __future__ import annotations
+
+import json
+import stat
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from attack_kit import ATTACK_AT, DURATION, SCENARIO, Attacker, LiveRun
+from cryptography import x509
+from cryptography.x509.oid import NameOID
+
+from lftrack import scenarios
+from lftrack.agents.cli import main
+from lftrack.agents.runtime.telemetry import read_records
+from lftrack.agents.runtime.virtual import simulate_virtual, summarize
+from lftrack.agents.secure import COORDINATOR, SecureError, acl_config, secure_cfg, write_certs
+from lftrack.transport import keys
+from lftrack.transport.wire import Message, StartMessage, encode, encode_start
+from lftrack.transport.zenoh_link import ZenohOptions
+
+SC = scenarios.load(SCENARIO)
+RUN = "sec-unit"
+
+
+def test_certs_one_ca_one_certificate_per_agent_and_no_ca_key(tmp_path: Path) -> None:
+    out = write_certs(SC, tmp_path / "certs", run=RUN, hosts=["10.0.0.7", "agents.example"])
+    ca = x509.load_pem_x509_certificate((out / "ca.pem").read_bytes())
+    ids = [*SC.agent_ids, COORDINATOR]
+    assert sorted(p.name for p in out.iterdir()) == sorted(["ca.pem", "acl.json5", "run.json",
+                                                            *(f"{i}.{e}" for i in ids for e in ("pem", "key"))])
+    for ident in [*SC.agent_ids, COORDINATOR]:
+        cert = x509.load_pem_x509_certificate((out / f"{ident}.pem").read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == ident
+        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+        assert {"localhost", ident, "agents.example"} <= set(sans.get_values_for_type(x509.DNSName))
+        assert {str(ip) for ip in sans.get_values_for_type(x509.IPAddress)} == {"127.0.0.1", "10.0.0.7"}
+        assert stat.S_IMODE((out / f"{ident}.key").stat().st_mode) == 0o600
+    other = write_certs(SC, tmp_path / "other", run=RUN)
+    assert (other / "ca.pem").read_bytes() != (out / "ca.pem").read_bytes()  # a fresh CA every time
+
+
+def test_access_control_follows_the_graph() -> None:
+    acl = acl_config(SC, RUN)
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    assert rules["own-leader"]["key_exprs"] == [f"lftrack/{RUN}-$*/leader/f1", keys.alive_key(RUN, "leader")]
+    assert rules["own-f1"]["key_exprs"] == [f"lftrack/{RUN}-$*/f1/f2", f"lftrack/{RUN}-$*/f1/f5",
+                                            keys.alive_key(RUN, "f1")]
+    assert rules["coordinator"]["key_exprs"] == [keys.control_key(RUN), keys.coordinator_key(RUN)]
+    policies = {p["id"]: p for p in acl["policies"]}
+    assert policies["coordinator"]["subjects"] == [COORDINATOR] and policies["own-f3"]["subjects"] == ["f3"]
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["f3"]["cert_common_names"] == ["f3"]
+    for rule in acl["rules"]:  # only the coordinator puts control messages; nobody but the owner its keys
+        if "put" in rule["messages"] and "ingress" in rule["flows"]:
+            owner = rule["id"].removeprefix("own-")
+            for key in rule["key_exprs"]:
+                if owner == COORDINATOR:
+                    assert key in (keys.control_key(RUN), keys.coordinator_key(RUN)), key
+                else:
+                    assert key.split("/")[2] == owner or key == keys.alive_key(RUN, owner), key
+
+
+def test_secure_cfg_checks_the_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = write_certs(SC, tmp_path / "certs", run=RUN)
+    cfg = secure_cfg(out, "f2", run=RUN)
+    tls = json.loads(cfg[0].partition(":")[2])
+    assert tls["enable_mtls"] is True and tls["listen_certificate"].endswith("f2.pem")
+    ZenohOptions(listen=["tls/127.0.0.1:0"], cfg=cfg).build_config()  # zenoh takes it
+    with pytest.raises(SecureError, match="for run"):
+        secure_cfg(out, "f2", run="another")
+    with pytest.raises(SecureError, match="missing"):
+        secure_cfg(out, "f9", run=RUN)
+    with pytest.raises(SecureError, match="not a certificate folder"):
+        secure_cfg(tmp_path, "f2", run=RUN)
+    assert main(["agent", "--scenario", SCENARIO, "--id", "f2", "--run", RUN, "--secure", str(out),
+                 "-l", "tcp/127.0.0.1:7447"]) == 2
+    assert "tls/ endpoints" in capsys.readouterr().err
+    assert main(["certs", SCENARIO, "--run", RUN, "--out", str(tmp_path / "cli")]) == 0
+    assert (tmp_path / "cli" / "acl.json5").is_file()
+
+
+def test_the_launcher_gives_its_agents_the_certificate_folder() -> None:
+    from lftrack.agents.cli import build_parser
+    from lftrack.agents.runtime.command import agent_command
+
+    args = agent_command("s.toml", "f1", run="r", out="o", listen=["tls/127.0.0.1:7001"], secure=Path("/c"))
+    assert args[args.index("--secure") + 1] == "/c" and build_parser().parse_args(args).secure == "/c"
+    assert build_parser().parse_args(["run", SCENARIO, "--secure"]).secure is True
+    assert build_parser().parse_args(["collect", "--scenario", SCENARIO, "--secure", "/c"]).secure == "/c"
+
+
+def _session_config(certs: Path | None, ident: str, *, eager: bool = True) -> zenoh.Config:
+    cfg = ["listen/endpoints:[]"] + (["connect/retry:{period_init_ms: 100, period_max_ms: 500}"] if eager else [])
+    if certs is not None:
+        cfg += secure_cfg(certs, ident, run=json.loads((certs / "run.json").read_text())["run"])
+    return ZenohOptions(cfg=cfg).build_config()
+
+
+@pytest.mark.integration
+@pytest.mark.timeout(600)
+def test_a_secure_run_shuts_out_outsiders_and_confines_an_insider(tmp_path: Path) -> None:
+    """``lftrack run --secure``: a plain peer and a peer with another CA's certificate cannot connect (nothing
+    they put arrives, not even as a refusal); with f2's stolen certificate, forged leader messages and starts are
+    dropped by Zenoh's access control before any agent sees them, and what f2 may still send on its own links
+    meets the agents' own checks ('future' at f3). The followers track within 2x of the larger of virtual time and
+    an unattacked secure run (TLS costs CPU: on this loaded machine secure runs measured 1.3-2.7x virtual time);
+    best of 3 attempts, as in test_probes."""
+    _, vm = summarize(SC, simulate_virtual(SC, duration=DURATION, progress=False).records, duration=DURATION)
+    plain = LiveRun(tmp_path / "unattacked" / "run", extra=["--secure"]).start()
+    try:
+        unattacked = plain.wait()
+    finally:
+        plain.kill()
+    assert unattacked["security"]["under_attack"] is False
+    reference = {f: max(float(e), unattacked["tracking"]["tail_max_per_follower"][f])
+                 for f, e in vm["tracking"]["tail_max_per_follower"].items()}
+    virtual = vm["tracking"]["tail_max_per_follower"]
+    print(f"\nunattacked secure run: x{({f: round(reference[f] / virtual[f], 2) for f in reference})} of virtual time")
+    ratios = []
+    for attempt in range(3):  # tracking: best of 3 within 2x of virtual time (machine load, see test_probes)
+        out = tmp_path / f"attempt{attempt}" / "run"
+        live = LiveRun(out, extra=["--secure"]).start()
+        try:
+            endpoints = list(live.endpoints().values())
+            assert all(e.startswith("tls/") for e in endpoints), endpoints
+            run = live.run_id()
+            foreign = write_certs(SC, tmp_path / f"foreign{attempt}", run=run)  # same names, another CA
+            insider = Attacker(endpoints, config=_session_config(out / "secure", "f2"))
+            # zenoh's default retry period for them (1 s, doubling): a peer that hammers TLS handshakes costs the
+            # agents CPU, which no access control can refuse (the module docstring)
+            outsiders = [Attacker([e.replace("tls/", "tcp/") for e in endpoints],
+                                  config=_session_config(None, "x", eager=False)),
+                         Attacker(endpoints, config=_session_config(foreign, "leader", eager=False))]
+            try:
+                data_run = insider.data_run()
+                now = insider.wait_sim(ATTACK_AT)
+                assert all(not o.captured(lambda k: True) for o in outsiders)  # they could not even listen
+                forged = 100
+                for a in [insider, *outsiders]:
+                    for k in range(forged):
+                        leader = Message(data_run, "leader", "f1", 10**9 + k, now + 0.5, {"x0": np.array([50.0]),
+                                                                                           "u0": np.zeros(1)})
+                        a.put(keys.data_key(data_run, "leader", "f1"), encode(leader))
+                        a.put(keys.control_key(run), encode_start(StartMessage(time.time() + 1, DURATION, 2.0)))
+                    if a is insider:  # its own link: allowed by the ACL, refused by the agent
+                        for k in range(forged):
+                            own = Message(data_run, "f2", "f3", 10**9 + k, 1e300,
+                                          {q: np.array([50.0]) for q in SC.algorithm.shared})
+                            a.put(keys.data_key(data_run, "f2", "f3"), encode(own))
+            finally:
+                for a in [insider, *outsiders]:
+                    a.close()
+            metrics = live.wait()
+        finally:
+            live.kill()
+        assert metrics["launcher"]["secure"] is True
+        sec = metrics["security"]
+        slack = metrics["network"]["agents"]["f3"]["overflowed"]  # an overloaded f3 may drop some unread
+        assert set(sec["by_link"]) == {"f2->f3"} and set(sec["by_link"]["f2->f3"]) == {"future"}, sec
+        assert forged - slack <= sec["by_link"]["f2->f3"]["future"] <= forged and sec["control_rejected"] == {}, sec
+        net = metrics["network"]
+        assert net["agents"]["f1"]["received"]["leader"] <= net["links"]["leader->f1"]["sent"]
+        ticks = [r for r in read_records(out / "agents" / "f1.telemetry") if r["k"] == "tick"]
+        assert min(age for r in ticks for age in r["age"].values()) >= -1.0
+        got = {f: float(e) for f, e in metrics["tracking"]["tail_max_per_follower"].items()}
+        ratio = {f: round(got[f] / reference[f], 2) for f in got}
+        ratios.append(ratio)
+        print(f"secure run, attempt {attempt}: tail errors x{ratio} of the reference")
+        if max(ratio.values()) <= 2.0:
+            return
+    pytest.fail(f"every attempt of the secure run tracked worse than 2x the reference: {ratios}")
+
