@@ -195,7 +195,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else None
     text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out,
-                        pythonpath=args.pythonpath)
+                        pythonpath=args.pythonpath, secure=args.secure)
     if out is None:
         sys.stdout.write(text)
     else:
@@ -253,14 +253,24 @@ RUN_ENV = "LFTRACK_RUN"  # the run id of `lftrack agent` and `lftrack collect` w
 
 
 def _run_id(args: argparse.Namespace, command: str) -> str:
-    """``--run``, else ``$LFTRACK_RUN``: there is no default, so that no two runs share an id by accident."""
+    """``--run``, else ``$LFTRACK_RUN``, else the run the ``--secure`` certificates were made for: there is no
+    default, so that no two runs share an id by accident."""
     from lftrack.transport.keys import validate_run_id
 
-    run = args.run or os.environ.get(RUN_ENV)
+    run = args.run or os.environ.get(RUN_ENV) or _certificates_run(args)
     if not run:
         raise ValueError(f"lftrack {command} needs the run id: --run RUN or {RUN_ENV}=RUN, the same for every agent "
                          "of the run and its coordinator, and a fresh one per run (e.g. --run demo-$(date +%s))")
     return validate_run_id(run)
+
+
+def _certificates_run(args: argparse.Namespace) -> str | None:
+    folder = getattr(args, "secure", None)
+    if not isinstance(folder, str):  # `lftrack run --secure` makes its own
+        return None
+    from lftrack.agents.secure import certificates_run
+
+    return certificates_run(Path(folder))
 
 
 def _start_token() -> bytes | None:
@@ -329,15 +339,18 @@ def _config_file(args: argparse.Namespace) -> str | None:
 def cmd_certs(args: argparse.Namespace) -> int:
     from lftrack import scenarios
     from lftrack.agents.secure import SecureError, write_certs
+    from lftrack.transport.keys import new_run_id, validate_run_id
 
     scenario = scenarios.load(args.scenario)
     try:
-        out = write_certs(scenario, Path(args.out), run=_run_id(args, "certs"), hosts=args.host, days=args.days)
+        run = validate_run_id(args.run or os.environ.get(RUN_ENV) or new_run_id())
+        out = write_certs(scenario, Path(args.out), run=run, hosts=args.host, days=args.days)
     except (SecureError, ValueError) as exc:
         print(f"lftrack certs: {exc}", file=sys.stderr)
         return 2
     print(f"wrote a CA, keys and certificates for {', '.join([*scenario.agent_ids, 'coordinator'])} and the "
-          f"run's access control to {out}; give each machine ca.pem, acl.json5, run.json and its own <id>.pem/.key")
+          f"access control of run {run} to {out}; give each machine ca.pem, acl.json5, run.json and its own "
+          "<id>.pem/.key (lftrack agent/collect --secure DIR take the run id from run.json)")
     return 0
 
 
@@ -376,7 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--id", required=True, help="agent id: leader, f1, f2, ...")
     p.add_argument("--run", help="run id shared by every agent of the run and its coordinator (default: "
-                   "$LFTRACK_RUN; required). Starts are checked against $LFTRACK_START_TOKEN when it is set")
+                   "$LFTRACK_RUN, else the run of the --secure certificates; required). Starts are checked "
+                   "against $LFTRACK_START_TOKEN when it is set")
     _add_zenoh_flags(p)
     p.add_argument("--out", default="telemetry", help="folder for this agent's telemetry file")
     p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
@@ -412,12 +426,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the file here instead of printing it")
     p.add_argument("--pythonpath", type=_folder, help="folder of algorithm plug-ins the scenario names (module:NAME): "
                    "mounted read-only into every container and put on PYTHONPATH")
+    p.add_argument("--secure", action="store_true", help="mutual TLS and access control with the certificates of "
+                   "`lftrack certs` in $LFTRACK_CERTS (default ./certs), each container mounting only its own key")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", help="run id shared by every agent of the run (default: $LFTRACK_RUN; required). "
-                   "Starts are signed with $LFTRACK_START_TOKEN when it is set")
+    p.add_argument("--run", help="run id shared by every agent of the run (default: $LFTRACK_RUN, else the run of "
+                   "the --secure certificates; required). Starts are signed with $LFTRACK_START_TOKEN when it is set")
     _add_zenoh_flags(p)
     p.add_argument("--telemetry", default="telemetry", help="folder the agents write their telemetry into")
     p.add_argument("--out", help="run directory (default: runs/<scenario>-collect-<time>)")
@@ -434,7 +450,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("certs", help="a per-run CA, per-agent certificates and access control for --secure runs")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
-    p.add_argument("--run", help="the run id the certificates are for (default: $LFTRACK_RUN; required)")
+    p.add_argument("--run", help="the run id the certificates are for (default: $LFTRACK_RUN, else a fresh one; "
+                   "written to run.json)")
     p.add_argument("--out", required=True, help="folder to write into")
     p.add_argument("--host", action="append", default=[], metavar="NAME",
                    help="an extra DNS name or IP address every certificate is valid for (repeatable)")

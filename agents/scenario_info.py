@@ -9,6 +9,7 @@ import numpy as np
 
 from lftrack.agents.analysis.graph_figure import hops_from_leader
 from lftrack.agents.core.profiles import profile_to_spec
+from lftrack.agents.runtime.guard import guard_for
 from lftrack.scenarios import Scenario, ScenarioError, load, network_spec, shipped
 
 __all__ = ["check_text", "shipped_lines"]
@@ -69,6 +70,7 @@ def _text(value: Any) -> str:
 def check_text(sc: Scenario) -> str:
     """The summary ``lftrack check`` prints for a scenario that loaded (the loader has validated it)."""
     alg, p, sim, rt = sc.algorithm, sc.params, sc.simulation, sc.runtime
+    guard = guard_for(sc)
     rates = sorted({rt.rate_of(a) for a in sc.agent_ids})
     inputs = [_profile(profile_to_spec(pr)) for pr in sc.leader.profiles]
     t = np.linspace(0.0, sc.duration, 4001)
@@ -90,6 +92,8 @@ def check_text(sc: Scenario) -> str:
              f"simulation    {sim.method}, dt {sim.dt:g} s, recorded every {sim.record_dt:g} s (lftrack simulate)",
              f"runtime       agents at {', '.join(f'{r:g}' for r in rates)} Hz, jitter {rt.jitter:g}, speed "
              f"{rt.speed:g}, max_age {'none' if rt.max_age is None else f'{rt.max_age:g} s'}",
+             f"accepts       stamps at most {guard.max_future:g} s ahead (max_future), values within "
+             f"+-{guard.bound:.3g} (plausible{' auto' if rt.plausible is None else ''}); beyond: refused, counted",
              *_network_lines(sc)]
     if sc.assumed:
         width = max(map(len, sc.assumed))

@@ -33,7 +33,8 @@ from lftrack.transport import keys
 if TYPE_CHECKING:
     from lftrack.scenarios import Scenario
 
-__all__ = ["COORDINATOR", "SecureError", "acl_config", "secure_cfg", "tls_endpoint", "write_certs"]
+__all__ = ["COORDINATOR", "SecureError", "acl_config", "certificates_run", "secure_cfg", "tls_endpoint",
+           "write_certs"]
 
 COORDINATOR = "coordinator"  # the common name of the coordinator's certificate (never an agent id)
 VALID_DAYS = 30
@@ -158,6 +159,15 @@ def _write(path: Path, data: bytes, *, private: bool) -> None:
         os.chmod(path, 0o600)
 
 
+def certificates_run(folder: Path) -> str | None:
+    """The run the certificates in ``folder`` were made for (its ``run.json``); ``None`` if it has none."""
+    try:
+        run = json.loads((Path(folder) / "run.json").read_text()).get("run")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return run if isinstance(run, str) else None
+
+
 def secure_cfg(folder: Path, ident: str, *, run: str) -> list[str]:
     """The ``--cfg`` entries of session ``ident`` (an agent id or ``coordinator``) of ``run``, from ``folder``."""
     folder = Path(folder).resolve()
@@ -171,6 +181,10 @@ def secure_cfg(folder: Path, ident: str, *, run: str) -> list[str]:
     for name in ("ca.pem", f"{ident}.pem", f"{ident}.key", "acl.json5"):
         if not (folder / name).is_file():
             raise SecureError(f"{folder / name} is missing: is {ident!r} an id of this run ({meta.get('ids')})?")
+    for name in ("ca.pem", f"{ident}.pem", f"{ident}.key", "acl.json5"):
+        if not os.access(folder / name, os.R_OK):
+            raise SecureError(f"{folder / name} is not readable by this user (uid {os.getuid()}): in containers, "
+                              "give the files to the containers' user, e.g. chown -R 1000:1000 on the folder")
     cert, key = str(folder / f"{ident}.pem"), str(folder / f"{ident}.key")
     tls = {"root_ca_certificate": str(folder / "ca.pem"), "listen_private_key": key, "listen_certificate": cert,
            "connect_private_key": key, "connect_certificate": cert, "enable_mtls": True,

@@ -30,22 +30,25 @@ def _number(value: float) -> str:
     return str(value) if isinstance(value, int) else repr(float(value))
 
 
-def agent_command(scenario_source: str, agent_id: str, *, run: str, out: str | Path, listen: Sequence[str] = (),
+def agent_command(scenario_source: str, agent_id: str, *, run: str | None, out: str | Path, listen: Sequence[str] = (),
                   connect: Sequence[str] = (), speed: float | None = None, duration: float | None = None,
                   start_timeout: float | None = None, cfg: Sequence[str] = (), mode: str | None = None,
                   config: str | None = None, secure: str | Path | None = None,
                   extra: Sequence[str] = ()) -> list[str]:
     """``["agent", "--scenario", scenario_source, "--id", agent_id, ...]``: the ``lftrack`` arguments of one agent.
 
-    ``out`` is its telemetry folder; ``listen``/``connect`` zenoh endpoints (``-l``/``-e``, one flag each),
-    ``cfg`` zenoh ``KEY:VALUE`` entries, ``mode`` ``peer`` or ``client``, ``config`` a zenoh configuration file
-    (``-c``), ``secure`` a certificate folder of ``lftrack certs`` (``--secure``); ``speed``, ``duration`` and
-    ``start_timeout`` are left to the agent's defaults when ``None``; ``extra`` is appended as is.
+    ``run`` is the run id (``None``: no ``--run``, the agent takes ``$LFTRACK_RUN`` or the run its ``--secure``
+    certificates were made for); ``out`` is its telemetry folder; ``listen``/``connect`` zenoh endpoints
+    (``-l``/``-e``, one flag each), ``cfg`` zenoh ``KEY:VALUE`` entries, ``mode`` ``peer`` or ``client``,
+    ``config`` a zenoh configuration file (``-c``), ``secure`` a certificate folder of ``lftrack certs``
+    (``--secure``); ``speed``, ``duration`` and ``start_timeout`` are left to the agent's defaults when ``None``;
+    ``extra`` is appended as is.
     """
     for name, value in (("scenario_source", scenario_source), ("agent_id", agent_id), ("run", run)):
-        if not isinstance(value, str) or not value:
+        if (not isinstance(value, str) or not value) and not (name == "run" and value is None):
             raise ValueError(f"{name} must be a non-empty string, got {value!r}")
-    args = [AGENT, "--scenario", scenario_source, "--id", agent_id, "--run", run, "--out", str(out)]
+    args = [AGENT, "--scenario", scenario_source, "--id", agent_id, *(["--run", run] if run else []),
+            "--out", str(out)]
     if start_timeout is not None:
         args += ["--start-timeout", _number(start_timeout)]
     if mode is not None:
