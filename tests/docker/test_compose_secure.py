@@ -1,13 +1,16 @@
 """The secure stack, ``lftrack compose --secure``: mutual TLS, and each container holds only its own key.
 
-No Docker Engine needed: the checked-in ``docker-compose.secure.yml`` is what the generator prints; its structure is
-read back with PyYAML; and every service's command, given exactly the certificate files its service mounts (copied
-from a real ``lftrack certs`` folder), builds a zenoh configuration with TLS and the run's access control, taking
-the run id from the certificates.
+No Docker Engine needed for all but the last test: the checked-in ``docker-compose.secure.yml`` is what the
+generator prints; its structure is read back with PyYAML; and every service's command, given exactly the
+certificate files its service mounts (copied from a real ``lftrack certs`` folder), builds a zenoh configuration
+with TLS and the run's access control, taking the run id from the certificates. The last test runs the stack
+(``-m docker``).
 """
 
 from __future__ import annotations
 
+import json
+import os
 import re
 import shutil
 import subprocess
@@ -15,11 +18,12 @@ from pathlib import Path
 
 import pytest
 import yaml
-from compose_testkit import REPO, unavailable
+from compose_testkit import REPO, Stack, unavailable
 
 from lftrack import scenarios
 from lftrack.agents.cli import _run_id, _zenoh_options, build_parser, main
 from lftrack.agents.compose import CERTS, compose_file
+from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.secure import COORDINATOR, SecureError, write_certs
 
 SECURE_FILE = REPO / "docker-compose.secure.yml"
@@ -102,3 +106,32 @@ def test_docker_compose_accepts_the_secure_file() -> None:
     out = subprocess.run(["docker-compose", "-f", str(SECURE_FILE), "config", "-q"], capture_output=True, text=True,
                          timeout=60, stdin=subprocess.DEVNULL)
     assert out.returncode == 0, out.stderr
+
+
+@pytest.mark.docker
+@pytest.mark.timeout(600)
+def test_the_secure_stack_runs(stack: Stack, tmp_path: Path) -> None:
+    """A full ``up`` of the secure stack: every agent and the collector on mutual TLS under the run's access
+    control, with its own key only; the run completes, the genuine traffic flows on every link, nothing refused."""
+    certs = write_certs(SC, tmp_path / "certs", run=f"{stack.project}-secure")
+    for path in certs.iterdir():  # the agents run as the image's user (uid 1000) and must read their key
+        if os.geteuid() == 0:
+            os.chown(path, 1000, 1000)
+        else:
+            path.chmod(0o644)  # a test folder only: the containers' user is not this one
+    compose = tmp_path / "docker-compose.secure.yml"
+    assert main(["compose", SCENARIO, "--secure", "--out", str(compose)]) == 0
+    stack.files = [compose]
+    stack.env.update(LFTRACK_CERTS=str(certs), LFTRACK_SPEED="4", LFTRACK_DURATION="20")
+    up = stack.compose("up", "--no-build", "--abort-on-container-exit", "--exit-code-from", "collector",
+                       timeout=400)
+    assert up.returncode == 0, up.stdout[-4000:] + up.stderr[-2000:]
+    assert json.loads((stack.run_dir / "status.json").read_text())["state"] == "complete"
+    metrics = stack.metrics()
+    assert metrics["security"]["under_attack"] is False
+    links = metrics["network"]["links"]
+    assert links and all(link["received"] > 0 for link in links.values()), links
+    for agent in SC.agent_ids:
+        start = next(r for r in read_records(stack.run_dir / "agents" / f"{agent}.telemetry")
+                     if r.get("what") == "start")
+        assert start["data_run"].startswith(f"{stack.project}-secure-")  # the run id of the certificates
