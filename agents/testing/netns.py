@@ -201,9 +201,9 @@ class NetnsLab:
         except KeyError:
             raise ValueError(f"{agent!r} is not in this lab: {sorted(self.members)}") from None
 
-    def endpoint(self, agent: str) -> str:
-        """The zenoh endpoint ``agent`` listens on."""
-        return f"tcp/{self.member(agent).ip}:{PORT}"
+    def endpoint(self, agent: str, scheme: str = "tcp") -> str:
+        """The zenoh endpoint ``agent`` listens on (``scheme`` ``tls`` in a secure run)."""
+        return f"{scheme}/{self.member(agent).ip}:{PORT}"
 
     def popen(self, agent: str, args: Sequence[str], *, stdout: IO[bytes] | int | None = subprocess.DEVNULL,
               stderr: IO[bytes] | int | None = subprocess.STDOUT) -> subprocess.Popen[bytes]:
@@ -214,17 +214,17 @@ class NetnsLab:
         return proc
 
     def spawn_agent(self, agent_id: str, scenario: Scenario, run: str, out: Path, connect: Sequence[str] = (), *,
-                    speed: float | None = None, duration: float | None = None,
-                    cfg: Sequence[str] = ()) -> subprocess.Popen[bytes]:
+                    speed: float | None = None, duration: float | None = None, cfg: Sequence[str] = (),
+                    secure: Path | None = None) -> subprocess.Popen[bytes]:
         """``lftrack agent`` in its namespace, listening on :meth:`endpoint` (``cfg``: zenoh ``KEY:VALUE``
-        overrides); its log in ``out/logs/<id>.log``."""
+        overrides; ``secure``: a certificate folder of ``lftrack certs``, TLS); its log in ``out/logs/<id>.log``."""
         (out / "logs").mkdir(parents=True, exist_ok=True)
         from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
 
         source = agent_scenario_file(scenario, out / "agents")
         args = python_command(agent_command(str(source), agent_id, run=run, out=out / "agents",
-                                            listen=[self.endpoint(agent_id)], connect=connect, speed=speed,
-                                            duration=duration, cfg=cfg))
+                                            listen=[self.endpoint(agent_id, "tls" if secure else "tcp")],
+                                            connect=connect, speed=speed, duration=duration, cfg=cfg, secure=secure))
         with open(out / "logs" / f"{agent_id}.log", "wb") as log:
             return self.popen(agent_id, args, stdout=log)
 
@@ -387,12 +387,14 @@ class NetnsLab:
 
     def run(self, scenario: Scenario, out: Path, *, duration: float | None = None, speed: float | None = None,
             schedule: Sequence[tuple[float, Callable[[], object]]] = (), run_id: str | None = None,
-            presence_timeout: float = 30.0, cfg: Sequence[str] = ()) -> dict[str, Any]:
+            presence_timeout: float = 30.0, cfg: Sequence[str] = (), secure: bool = False) -> dict[str, Any]:
         """Run ``scenario`` with ``schedule``'s actions at simulated times; write the run directory at ``out``
         (``extra={"netns": self.record}``, the launcher's record under ``"launcher"``). Returns the metrics.
 
         Actions run in a worker thread, one after the other; faults still in place at the end stay until
-        healed or the lab's exit. ``cfg``: zenoh ``KEY:VALUE`` overrides for the agents and the coordinator."""
+        healed or the lab's exit. ``cfg``: zenoh ``KEY:VALUE`` overrides for the agents and the coordinator;
+        ``secure``: mutual TLS and the run's access control, certificates in ``out/secure`` (as ``lftrack run
+        --secure``; valid for the lab's addresses)."""
         from lftrack.agents.rundir import RunDir, scenario_record
         from lftrack.agents.runtime.launch import interruptible
         from lftrack.agents.runtime.results import write_distributed_run
@@ -412,7 +414,7 @@ class NetnsLab:
             rundir.write_json("scenario.json", scenario_record(scenario))
             # SIGINT/SIGTERM cancel the run and surface as KeyboardInterrupt (so the lab is torn down)
             seen = asyncio.run(interruptible(self._run(scenario, out, run_id, speed, duration, schedule,
-                                                        presence_timeout, list(cfg))))
+                                                        presence_timeout, list(cfg), secure)))
             paths = {a: out / "agents" / f"{a}.telemetry" for a in scenario.agent_ids}
             records = {a: read_records(p) for a, p in paths.items() if p.exists()}
             if len(records) < len(paths):
@@ -423,17 +425,25 @@ class NetnsLab:
 
     async def _run(self, scenario: Scenario, out: Path, run_id: str, speed: float, duration: float,
                    schedule: Sequence[tuple[float, Callable[[], object]]], presence_timeout: float,
-                   cfg: list[str]) -> dict[str, Any]:
+                   cfg: list[str], secure: bool = False) -> dict[str, Any]:
         from lftrack.agents.runtime.coordinator import Coordinator
         from lftrack.agents.runtime.launch import mesh
         from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport
 
         ids = scenario.agent_ids
-        endpoints = {a: self.endpoint(a) for a in ids}
+        certs, coordinator_cfg = None, list(cfg)
+        if secure:
+            from lftrack.agents.secure import COORDINATOR, secure_cfg, write_certs
+
+            hosts = [self.host, *(m.ip for m in self.members.values())]
+            certs = write_certs(scenario, out / "secure", run=run_id, hosts=hosts)
+            coordinator_cfg += secure_cfg(certs, COORDINATOR, run=run_id)
+        endpoints = {a: self.endpoint(a, "tls" if secure else "tcp") for a in ids}
         dials = mesh(scenario, endpoints)
-        procs = {a: self.spawn_agent(a, scenario, run_id, out, dials[a], speed=speed, duration=duration, cfg=cfg)
+        procs = {a: self.spawn_agent(a, scenario, run_id, out, dials[a], speed=speed, duration=duration, cfg=cfg,
+                                     secure=certs)
                  for a in ids}  # before the coordinator's session opens: no fork after open
-        options = ZenohOptions(connect=list(endpoints.values()), cfg=cfg)
+        options = ZenohOptions(connect=list(endpoints.values()), cfg=coordinator_cfg)
         transport = ZenohTransport.open(options, asyncio.get_running_loop())
         stop = asyncio.Event()
         try:
@@ -454,7 +464,7 @@ class NetnsLab:
             transport.close()
             self._clock = None
         return {"exit_codes": dict(zip(procs, codes, strict=True)), "presence_s": presence_s,
-                "events": coordinator.events, "t0": coordinator.t0}
+                "events": coordinator.events, "t0": coordinator.t0, "secure": secure}
 
     async def _apply(self, schedule: Sequence[tuple[float, Callable[[], object]]], coordinator: Any) -> None:
         while coordinator.t0 is None:
