@@ -56,13 +56,12 @@ def _crypto() -> Any:
     return cryptography
 
 
-def _links(scenario: Scenario) -> dict[str, list[str]]:
-    """Per agent id, whom it sends estimates to (its out-neighbours in the graph; the leader: b_i > 0)."""
-    g = scenario.graph
-    out: dict[str, list[str]] = {"leader": [g.ids[i] for i in range(g.n) if g.b[i] > 0]}
-    for i, fid in enumerate(g.ids):
-        out[fid] = sorted(g.ids[j] for j in g.neighbours(i))
-    return out
+def _links(scenario: Scenario, run: str) -> dict[str, list[str]]:
+    """Per agent id, whom it sends estimates to: the targets of its core (followers: graph neighbours; the
+    leader: the followers with b_i > 0), so the ACL allows exactly the keys the agents publish on."""
+    from lftrack.agents.runtime.agent import cores_for
+
+    return {agent: sorted(core.targets) for agent, core in cores_for(scenario, run).items()}
 
 
 def acl_config(scenario: Scenario, run: str) -> dict[str, Any]:
@@ -86,7 +85,7 @@ def acl_config(scenario: Scenario, run: str) -> dict[str, Any]:
     policies: list[dict[str, Any]] = [{"id": "everyone", "rules": ["observe", "receive", "replies"],
                                        "subjects": ["run"]},
                                       {"id": COORDINATOR, "rules": ["coordinator"], "subjects": [COORDINATOR]}]
-    for agent, targets in _links(scenario).items():
+    for agent, targets in _links(scenario, run).items():
         rules.append({"id": f"own-{agent}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "liveliness_token"],
                       "key_exprs": [*(f"lftrack/{data}/{agent}/{dst}" for dst in targets),
