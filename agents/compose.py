@@ -11,6 +11,12 @@ clean exit (the end of the run, or its coordinator vanished because the agent wa
 can rejoin; the collector re-sends the start to agents that come back. Setting ``LFTRACK_ROUTER``
 (e.g. ``tcp/router:7447``, profile ``router``) switches agents and collector to ``--mode client``.
 
+The run id is ``${LFTRACK_RUN:-compose}`` unless ``--run`` fixes one: a name for the control plane (starts and
+liveliness), while the estimates of every start flow under ``<run>-<t0 in ms>``
+(:func:`lftrack.transport.keys.data_run_id`), so packets of an earlier run on the same id never match a later
+one. ``LFTRACK_START_TOKEN``, when set, is shared by collector and agents: the agents then take only starts
+signed with it.
+
 The YAML is written by hand (no YAML library needed) so the output is stable byte for byte: the
 checked-in ``docker-compose.yml`` is ``lftrack compose paper-first-order``.
 """
@@ -26,6 +32,7 @@ from pathlib import Path
 from lftrack import scenarios
 from lftrack.agents.runtime.command import agent_command
 from lftrack.agents.runtime.launch import mesh
+from lftrack.agents.secure import COORDINATOR
 from lftrack.scenarios import Scenario
 
 __all__ = ["DEFAULT_IMAGE", "PORT", "ROUTER_IMAGE", "compose_file", "render"]
@@ -35,7 +42,10 @@ ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # the zenoh version of eclipse-zenoh in p
 PORT = 7447
 TELEMETRY = "/runs/telemetry"  # inside the volume mounted on /runs (owned by the image's user)
 PLUGINS = "/plugins"  # where --pythonpath is mounted in every container
+CERTS = "/certs"  # where a secure stack mounts each container's own certificate files
+CERTS_HOST = "${LFTRACK_CERTS:-./certs}"  # the host folder of `lftrack certs`, in a secure stack
 
+RUN_ENV_DEFAULT = "${LFTRACK_RUN:-compose}"  # the stack's run id unless `lftrack compose --run` fixes one
 _PLAIN = re.compile(r"[A-Za-z/_.-][A-Za-z0-9_./-]*")
 _YAML_WORDS = {"y", "n", "yes", "no", "on", "off", "true", "false", "null", "~"}
 
@@ -106,19 +116,33 @@ def _block(script: str, indent: int) -> str:
     return "\n".join(" " * indent + line if line else line for line in script.rstrip("\n").split("\n"))
 
 
-def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed: float | None = None,
-           image: str = DEFAULT_IMAGE, scenario_mount: str | None = None, plugins: str | None = None) -> str:
+def cert_mounts(ident: str) -> list[str]:
+    """The read-only mounts of session ``ident``'s own files of ``lftrack certs`` (never another's key)."""
+    return [f"{CERTS_HOST}/{name}:{CERTS}/{name}:ro" for name in ("ca.pem", "acl.json5", "run.json", f"{ident}.pem",
+                                                                  f"{ident}.key")]
+
+
+def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, speed: float | None = None,
+           image: str = DEFAULT_IMAGE, scenario_mount: str | None = None, plugins: str | None = None,
+           secure: bool = False) -> str:
     """The compose file of ``scenario``; agents load it as ``scenario_ref`` (a shipped name, or a path
-    inside the containers that ``scenario_mount`` ("host:container:ro") provides). ``plugins``: a host folder
-    mounted read-only on :data:`PLUGINS` and put on every container's ``PYTHONPATH`` (algorithm plug-ins that a
-    scenario names as ``module:NAME``)."""
-    generator = " ".join(["lftrack compose", scenario_mount.split(":")[0] if scenario_mount else scenario_ref,
-                          *(["--run", run] if run != "compose" else []), *(["--speed", _fmt(speed)] if speed else []),
+    inside the containers that ``scenario_mount`` ("host:container:ro") provides). Without ``run``, the run id is
+    ``${LFTRACK_RUN:-compose}``. ``plugins``: a host folder mounted read-only on :data:`PLUGINS` and put on every
+    container's ``PYTHONPATH`` (algorithm plug-ins that a scenario names as ``module:NAME``).
+
+    ``secure``: mutual TLS and the run's access control (``--secure``), ``tls/`` endpoints, each container with
+    only its own certificate and key of ``lftrack certs`` (:func:`cert_mounts`); the run id is the one the
+    certificates were made for (their ``run.json``) unless ``run`` fixes it; no router profile."""
+    source = scenario_mount.split(":")[0] if scenario_mount else scenario_ref
+    generator = " ".join(["lftrack compose", source,
+                          *(["--run", run] if run is not None else []), *(["--speed", _fmt(speed)] if speed else []),
                           *(["--image", image] if image != DEFAULT_IMAGE else []),
-                          *(["--pythonpath", plugins] if plugins else [])])
+                          *(["--pythonpath", plugins] if plugins else []), *(["--secure"] if secure else [])])
+    run = RUN_ENV_DEFAULT if run is None and not secure else run
+    scheme = "tls" if secure else "tcp"
     speed = speed or scenario.runtime.speed
     agents = scenario.agent_ids
-    dials = mesh(scenario, {a: f"tcp/{a}:{PORT}" for a in agents})
+    dials = mesh(scenario, {a: f"{scheme}/{a}:{PORT}" for a in agents})
     deps = {a: [e.split("/")[1].split(":")[0] for e in dials[a]] for a in agents}
     mounts = (["telemetry:/runs"] + ([scenario_mount] if scenario_mount else [])
               + ([f"{plugins}:{PLUGINS}:ro"] if plugins else []))
@@ -128,6 +152,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "# collector that coordinates the run and writes the run directory.",
         f"# Generated by `{generator}`; regenerate it instead of editing it.",
         "#",
+        *(_secure_head(source) if secure else []),
         "#   docker-compose up --abort-on-container-exit --exit-code-from collector",
         "#   docker-compose down -v",
         "#",
@@ -139,8 +164,15 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "#                             stays below this bound (default none: exit 0 once the run completed)",
         "#   LFTRACK_RUN_DIR           host folder for the run directory (default ./runs/compose)",
         "#   LFTRACK_UID, LFTRACK_GID  owner of that folder, the collector runs as it (default 1000:1000)",
-        "#   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447 with --profile router",
-        "#   ZENOH_ROUTER_IMAGE        image of the router (default the official one, pulled from Docker Hub)",
+        *(["#   LFTRACK_CERTS             host folder of `lftrack certs` (default ./certs)"] if secure else
+          ["#   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447 with --profile router"]),
+        *(["#   LFTRACK_RUN               run id of the stack (default compose); the estimates of each start flow",
+           "#                             under <run>-<t0 in ms>, so packets of an earlier run never match"]
+          if run == RUN_ENV_DEFAULT else []),
+        "#   LFTRACK_START_TOKEN       a secret for collector and agents: agents take only starts signed with it",
+        "#                             (default none: any peer on the stack's network can start the agents)",
+        *([] if secure else
+          ["#   ZENOH_ROUTER_IMAGE        image of the router (default the official one, pulled from Docker Hub)"]),
         "",
         "x-agent: &agent",
         f"  image: {_q('${LFTRACK_IMAGE:-' + image + '}')}",
@@ -156,7 +188,8 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         _block(_AGENT_SUPERVISOR, 6),
         "    - lftrack-agent",
         "  environment:",
-        f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        *([] if secure else [f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}"]),
+        f"    LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         *pythonpath,
         "  volumes:",
         *[f"    - {_q(m)}" for m in mounts],
@@ -173,19 +206,21 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
     for a in agents:
         # the supervisor runs `lftrack agent "$@"`: the command is what follows the subcommand
         cmd = agent_command(scenario_ref, a, run=run, out=TELEMETRY, start_timeout=86400,
-                            listen=[f"tcp/0.0.0.0:{PORT}"], connect=dials[a])[1:]
+                            listen=[f"{scheme}/0.0.0.0:{PORT}"], connect=dials[a], secure=CERTS if secure else None)[1:]
         body += [f"  {a}:", "    <<: *agent", "    command: " + _flow(cmd, 13)]
+        if secure:  # its own certificate and key besides the common mounts (a list replaces the anchor's)
+            body += ["    volumes:", *[f"      - {_q(m)}" for m in [*mounts, *cert_mounts(a)]]]
         if deps[a]:
             body += ["    depends_on:"]
             for d in deps[a]:
                 body += [f"      {d}:", "        condition: service_healthy"]
         body.append("")
-    cmd = ["--scenario", scenario_ref, "--run", run, "--telemetry", TELEMETRY, "--out", "/out",
+    cmd = ["--scenario", scenario_ref, *(["--run", run] if run else []), "--telemetry", TELEMETRY, "--out", "/out",
            "--speed", f"${{LFTRACK_SPEED:-{_fmt(speed)}}}",
            "--duration", f"${{LFTRACK_DURATION:-{_fmt(scenario.duration)}}}",
-           "--require-tracking", "${LFTRACK_REQUIRE_TRACKING:-none}"]
+           "--require-tracking", "${LFTRACK_REQUIRE_TRACKING:-none}", *(["--secure", CERTS] if secure else [])]
     for a in agents:
-        cmd += ["-e", f"tcp/{a}:{PORT}"]
+        cmd += ["-e", f"{scheme}/{a}:{PORT}"]
     body += [
         "  collector:",
         f"    image: {_q('${LFTRACK_IMAGE:-' + image + '}')}",
@@ -203,32 +238,52 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str = "compose", speed
         "      - lftrack-collect",
         "    command: " + _flow(cmd, 13),
         "    environment:",
-        f"      LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}",
+        *([] if secure else [f"      LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}"]),
+        f"      LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         *["  " + line for line in pythonpath],
         "    volumes:",
-        *[f"      - {_q(m)}" for m in ["telemetry:/runs:ro", *mounts[1:], "${LFTRACK_RUN_DIR:-./runs/compose}:/out"]],
+        *[f"      - {_q(m)}" for m in ["telemetry:/runs:ro", *mounts[1:], "${LFTRACK_RUN_DIR:-./runs/compose}:/out",
+                                    *(cert_mounts(COORDINATOR) if secure else [])]],
         "    depends_on:",
         *[line for a in agents for line in (f"      {a}:", "        condition: service_healthy")],
         "",
-        "  # Client/router topology (not used unless LFTRACK_ROUTER is set):",
-        "  #   LFTRACK_ROUTER=tcp/router:7447 docker-compose --profile router up \\",
-        "  #     --abort-on-container-exit --exit-code-from collector",
-        "  router:",
-        f"    image: {_q('${ZENOH_ROUTER_IMAGE:-' + ROUTER_IMAGE + '}')}",
-        "    profiles: [router]",
-        "    init: true",
-        "    command: " + _flow(["-l", f"tcp/0.0.0.0:{PORT}", "--no-multicast-scouting"], 13),
-        "",
+        *([] if secure else _ROUTER_SERVICE),
         "volumes:",
         "  telemetry:",
     ]
     return "\n".join(head + body) + "\n"
 
 
-def compose_file(name_or_path: str, *, run: str = "compose", speed: float | None = None,
-                 image: str = DEFAULT_IMAGE, out: Path | None = None, pythonpath: str | Path | None = None) -> str:
+_ROUTER_SERVICE = [
+    "  # Client/router topology (not used unless LFTRACK_ROUTER is set):",
+    "  #   LFTRACK_ROUTER=tcp/router:7447 docker-compose --profile router up \\",
+    "  #     --abort-on-container-exit --exit-code-from collector",
+    "  router:",
+    f"    image: {_q('${ZENOH_ROUTER_IMAGE:-' + ROUTER_IMAGE + '}')}",
+    "    profiles: [router]",
+    "    init: true",
+    "    command: " + _flow(["-l", f"tcp/0.0.0.0:{PORT}", "--no-multicast-scouting"], 13),
+    "",
+]
+
+def _secure_head(source: str) -> list[str]:
+    return [
+        "# Secure: mutual TLS with the certificates of `lftrack certs` and the run's access control (each agent",
+        "# puts only on its own keys, only the collector starts the run). Each container mounts only ca.pem,",
+        "# acl.json5, run.json and its own <id>.pem/.key; the run id is the one in run.json. First:",
+        "#",
+        f"#   lftrack certs {source} --out certs   # a fresh run id, a CA, a key per agent",
+        "#   chown -R 1000:1000 certs   # unless you are uid 1000: the containers' user reads its key",
+        "#",
+    ]
+
+
+def compose_file(name_or_path: str, *, run: str | None = None, speed: float | None = None,
+                 image: str = DEFAULT_IMAGE, out: Path | None = None, pythonpath: str | Path | None = None,
+                 secure: bool = False) -> str:
     """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder);
-    ``pythonpath``: a folder of algorithm plug-ins, bind-mounted the same way and put on ``PYTHONPATH``."""
+    ``pythonpath``: a folder of algorithm plug-ins, bind-mounted the same way and put on ``PYTHONPATH``;
+    ``secure``: the secure stack (:func:`render`)."""
     base = (out.parent if out else Path.cwd()).resolve()
 
     def relative(path: Path) -> str:
@@ -245,7 +300,8 @@ def compose_file(name_or_path: str, *, run: str = "compose", speed: float | None
     path = scenarios.resolve(name_or_path).resolve()
     shipped = {p.resolve(): name for name, p in scenarios.shipped().items()}
     if path in shipped:
-        return render(scenario, scenario_ref=shipped[path], run=run, speed=speed, image=image, plugins=plugins)
+        return render(scenario, scenario_ref=shipped[path], run=run, speed=speed, image=image, plugins=plugins,
+                      secure=secure)
     inside = f"/scenario/{path.name}"
     return render(scenario, scenario_ref=inside, run=run, speed=speed, image=image,
-                  scenario_mount=f"{relative(path)}:{inside}:ro", plugins=plugins)
+                  scenario_mount=f"{relative(path)}:{inside}:ro", plugins=plugins, secure=secure)

@@ -100,7 +100,8 @@ def replay_agent(scenario: Scenario, run: str, agent: str, records: Iterable[Map
     for r in records:
         kind = r.get("k")
         if kind == "event" and r.get("what") == "start":
-            core = cores_for(scenario, run)[agent]  # a (re)started process: a fresh core
+            life_run = r.get("data_run") or r.get("run") or run  # the run id its estimates carried
+            core = cores_for(scenario, life_run)[agent]  # a (re)started process: a fresh core
             lives += 1
             listens = listens or bool(core.senders)
         elif core is None:
@@ -152,9 +153,12 @@ def run_scenario_of(run_dir: Path) -> Scenario:
 
 
 def _run_id(records: Iterable[Mapping[str, Any]]) -> str | None:
+    """The run id of the first start event (``data_run``: what the estimates of that start carried)."""
     for r in records:
-        if r.get("k") == "event" and r.get("what") == "start" and isinstance(r.get("run"), str):
-            return r["run"]
+        if r.get("k") == "event" and r.get("what") == "start":
+            run = r.get("data_run") or r.get("run")
+            if isinstance(run, str):
+                return run
     return None
 
 
