@@ -501,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--linger", type=non_negative_float, default=0.0, metavar="SECONDS",
                    help="after the end, keep serving the telemetry file to the collector for up to SECONDS "
                         "(it releases the agent once it has everything; default 0: exit at once)")
-    p.add_argument("--secure", metavar="DIR", type=folder, help="certificate folder of `lftrack certs`: mutual TLS "
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS "
                    "(tls/ endpoints only) and the run's access control")
     p.set_defaults(handler=cmd_agent)
 
@@ -543,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the run of the --secure certificates; required). Starts are signed with $LFTRACK_START_TOKEN "
                    "when it is set")
     _add_zenoh_flags(p)
-    p.add_argument("--telemetry", metavar="FOLDER", type=folder,
+    p.add_argument("--telemetry", metavar="FOLDER",
                    help="read the agents' telemetry files from this shared folder (default: receive them over zenoh, "
                         "no shared disk needed)")
     p.add_argument("--out", type=out_dir, help="run directory (default: runs/<scenario>-collect-<time>)")
@@ -551,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=positive_float, help="simulated seconds (default: the scenario's)")
     p.add_argument("--presence-timeout", type=positive_float, default=60.0,
                    help="seconds to wait for every agent's liveliness token")
-    p.add_argument("--secure", metavar="DIR", type=folder, help="certificate folder of `lftrack certs`: mutual TLS "
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS "
                    "(tls/ endpoints only) and the run's access control, as the coordinator")
     p.add_argument("--require-tracking", type=bound, default=None, metavar="BOUND",
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "

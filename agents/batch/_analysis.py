@@ -109,6 +109,7 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
             "late_p95_s": 0.0 if n else None, "missed_ticks": 0, "late_substeps": 0,
             "on_time_fraction": 1.0 if n else None, "received": received, "rejected": {}, "stale": stale,
             "overwritten": overwritten, "expired": expired, "message_age_s": _quantiles(mine),
+            "control_rejected": {}, "overflowed": 0,  # no wire, no control plane, no receive queue
             "events": events[agent]}
     for kind, box in runs.boxes.items():
         ls = runs.links[kind]
@@ -121,7 +122,7 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
                 sent = min(sent, _ticks(runs, b, j)) if j is not None else sent
                 rec = int(box.received[b, i, s])
                 if sent or rec:
-                    links[f"{src}->{dst}"] = {"sent": sent, "received": rec, "lost": max(sent - rec, 0)}
+                    links[f"{src}->{dst}"] = {"sent": sent, "received": rec, "lost": max(sent - rec, 0), "rejected": {}}
     ages_all = np.concatenate(all_ages) if all_ages else np.array([])
     return {"agents": agents, "links": dict(sorted(links.items())), "message_age_s": _quantiles(ages_all)}
 

@@ -4,6 +4,7 @@ distribution over seeds where something is."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -97,7 +98,9 @@ def test_the_metrics_are_those_of_the_agent_runner() -> None:
 
 
 def test_a_diverging_run_is_marked_diverged_by_both() -> None:
-    base = _load("baseline-first-order", rate_hz=100.0)
+    # The agents' guard refuses estimates beyond [runtime] plausible, which the batched engine does not model:
+    # unbounded here, so that both see the same divergence.
+    base = _load("baseline-first-order", rate_hz=100.0, plausible=math.inf)
     sc = dataclasses.replace(base, params=dataclasses.replace(base.params, k1=80.0))
     runs, agents, _ = _both(sc, FaultModel(), duration=12.0)
     died = {fid: float(runs.t[k]) for fid, k in zip(sc.graph.ids, runs.died[0], strict=True) if k < runs.t.size}

@@ -121,8 +121,8 @@ def test_the_run_directory_is_the_one_real_runs_leave(paper: Scenario, tmp_path)
     for name in ("timeseries.npz", "timeseries.csv", "metrics.json", "report.md", "scenario.json", "status.json",
                  "faults.json", "fault_events.jsonl", "figure3.png"):
         assert (out / name).stat().st_size > 0, name
-    assert sorted(p.name for p in (out / "agents").iterdir()) == [f"{a}.telemetry" for a in
-                                                                  sorted(paper.agent_ids)]
+    assert sorted(p.name for p in (out / "agents").iterdir()) == sorted(  # scenario.json: what replay rebuilds from
+        ["scenario.json", *(f"{a}.telemetry" for a in paper.agent_ids)])
     assert json.loads((out / "status.json").read_text())["state"] == "complete"
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["virtual"]["seed"] == 5 and metrics["faults"]["statistics"]["lost"] > 0
