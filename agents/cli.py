@@ -1,4 +1,4 @@
-"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | scenarios | check``."""
+"""The ``lftrack`` command line: ``simulate | run | agent | host | sweep | compose | collect | scenarios | check``."""
 
 from __future__ import annotations
 
@@ -105,7 +105,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         from lftrack.agents.runtime.launch import run_to_dir
 
-        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed)
+        metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed,
+                             agents_per_process=args.agents_per_process)
     print(summary_table(metrics))
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
@@ -134,17 +135,39 @@ def cmd_agent(args: argparse.Namespace) -> int:
     import logging
 
     from lftrack import scenarios
-    from lftrack.agents.runtime.process import AgentOptions, agent_main
+    from lftrack.agents.runtime.process import agent_main
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
-    zopts = _zenoh_options(args)
-    opts = AgentOptions(run=args.run, agent_id=args.id, out=Path(args.out), t0=args.t0, speed=args.speed,
-                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed)
     try:
-        return asyncio.run(agent_main(scenario, opts, zopts))
+        return asyncio.run(agent_main(scenario, _agent_options(args, args.id), _zenoh_options(args)))
     except (ValueError, RuntimeError) as exc:
         print(f"lftrack agent: {exc}", file=sys.stderr)
+        return 2
+
+
+def _agent_options(args: argparse.Namespace, agent_id: str) -> Any:
+    """The options of one agent from the flags ``agent`` and ``host`` share."""
+    from lftrack.agents.runtime.process import AgentOptions
+
+    return AgentOptions(run=args.run, agent_id=agent_id, out=Path(args.out), t0=args.t0, speed=args.speed,
+                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed)
+
+
+def cmd_host(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from lftrack import scenarios
+    from lftrack.agents.runtime.host import host_main
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    scenario = scenarios.load(args.scenario)
+    ids = [a.strip() for a in args.agents.split(",") if a.strip()]
+    try:
+        return asyncio.run(host_main(scenario, [_agent_options(args, a) for a in ids], _zenoh_options(args)))
+    except (ValueError, RuntimeError) as exc:
+        print(f"lftrack host: {exc}", file=sys.stderr)
         return 2
 
 
@@ -259,6 +282,18 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _agents_per_process(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 or 'auto', got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 or 'auto', got {text!r}")
+    return value
+
+
 def _bound(text: str) -> float | None:
     return None if text.lower() == "none" else _positive(text)
 
@@ -290,6 +325,18 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
                    "own tools; else zenoh's defaults)")
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                    help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
+
+
+def _add_agent_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of ``agent`` and ``host`` after the agent id(s)."""
+    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
+    _add_zenoh_flags(p)
+    p.add_argument("--out", default="telemetry", help="folder for the agents' telemetry files (one per agent)")
+    p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
+    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second, with --t0")
+    p.add_argument("--duration", type=_positive, help="simulated seconds, with --t0")
+    p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
+    p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
 
 
 def _zenoh_options(args: argparse.Namespace) -> Any:
@@ -324,6 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
     p.add_argument("--record", action="store_true",
                    help="with --virtual: record every input of each agent, for `lftrack replay` (real runs always do)")
+    p.add_argument("--agents-per-process", type=_agents_per_process, default=1, metavar="K",
+                   help="real runs: K agents per process on one Zenoh session (`lftrack host`), or 'auto' "
+                        "(one process per core); default 1")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("replay", help="re-execute a run's agents from their records; exit 1 unless it matches",
@@ -340,15 +390,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--id", required=True, help="agent id: leader, f1, f2, ...")
-    p.add_argument("--run", default="lftrack", help="run id shared by every agent of the run")
-    _add_zenoh_flags(p)
-    p.add_argument("--out", default="telemetry", help="folder for this agent's telemetry file")
-    p.add_argument("--t0", type=float, help="start at this wall time (epoch s) instead of waiting for a coordinator")
-    p.add_argument("--speed", type=_positive, help="simulated seconds per wall second, with --t0")
-    p.add_argument("--duration", type=_positive, help="simulated seconds, with --t0")
-    p.add_argument("--start-timeout", type=_positive, default=120.0, help="seconds to wait for the start message")
-    p.add_argument("--seed", type=int, default=0, help="seed of the tick jitter")
+    _add_agent_flags(p)
     p.set_defaults(handler=cmd_agent)
+
+    p = sub.add_parser("host", help="run several agents in one process and one Zenoh session",
+                       description="Run the listed agents as `lftrack agent` would run each of them (same keys, "
+                                   "tokens, faults, telemetry files), on one event loop and one Zenoh session.")
+    p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
+    p.add_argument("--agents", required=True, help="comma list of agent ids, e.g. leader,f1,f2")
+    _add_agent_flags(p)
+    p.set_defaults(handler=cmd_host)
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")

@@ -144,8 +144,8 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 class _Resources:
     """Everything a transport declared, released once (by close, GC or the exit hook)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
-        self.session = session
+    def __init__(self, session: zenoh.Session, *, owns_session: bool = True) -> None:
+        self.session, self.owns_session = session, owns_session
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.reliable: dict[str, zenoh.Publisher] = {}
         self.subscribers: list[zenoh.Subscriber[Any]] = []
@@ -161,6 +161,8 @@ class _Resources:
                 _log.debug("undeclare failed during close: %s", exc)
         for container in (self.subscribers, self.tokens, self.publishers, self.reliable):
             container.clear()
+        if not self.owns_session:
+            return
         try:
             self.session.close()
         except zenoh.ZError as exc:
@@ -186,10 +188,10 @@ threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
 class ZenohTransport:
     """A :class:`lftrack.transport.base.Transport` over one zenoh session, delivering on ``loop``."""
 
-    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop) -> None:
-        """Wrap an open session (use :meth:`open`); the transport owns and closes it."""
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *, owns_session: bool = True) -> None:
+        """Wrap an open session (use :meth:`open`); the transport owns and closes it (not a :meth:`share`)."""
         self._loop = loop
-        self._res = _Resources(session)
+        self._res = _Resources(session, owns_session=owns_session)
         self._finalizer = weakref.finalize(self, self._res.release)
         self._closed = False
         self._published = self._delivered = self._bytes_out = self._bytes_in = 0
@@ -204,6 +206,16 @@ class ZenohTransport:
         except zenoh.ZError as exc:
             raise BrokenTransportError(f"cannot open zenoh session ({options}): {exc}") from None
         return cls(session, loop)
+
+    def share(self) -> ZenohTransport:
+        """Another transport over this one's session, with its own publishers, subscriptions, tokens and counters.
+
+        Its :meth:`close` undeclares only what it declared (its tokens disappear, its handlers stop), as if a
+        process had left; the session stays open until this transport closes. An agent host gives each of its
+        agents one, so that an agent ending early looks to the others like a process ending.
+        """
+        self._check_open("share")
+        return ZenohTransport(self._res.session, self._loop, owns_session=False)
 
     @property
     def closed(self) -> bool:

@@ -18,9 +18,10 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from lftrack.scenarios import Scenario
 
-__all__ = ["AGENT", "agent_command", "agent_scenario_file", "python_command"]
+__all__ = ["AGENT", "HOST", "agent_command", "agent_scenario_file", "host_command", "python_command"]
 
-AGENT = "agent"  # the subcommand
+AGENT = "agent"  # the subcommand of one agent
+HOST = "host"  # the subcommand of several agents in one process
 
 
 def _number(value: float) -> str:
@@ -40,10 +41,32 @@ def agent_command(scenario_source: str, agent_id: str, *, run: str, out: str | P
     ``cfg`` zenoh ``KEY:VALUE`` entries, ``mode`` ``peer`` or ``client``; ``speed``, ``duration`` and
     ``start_timeout`` are left to the agent's defaults when ``None``; ``extra`` is appended as is.
     """
-    for name, value in (("scenario_source", scenario_source), ("agent_id", agent_id), ("run", run)):
+    return _command(AGENT, scenario_source, ("agent_id", "--id", agent_id), run=run, out=out, listen=listen,
+                    connect=connect, speed=speed, duration=duration, start_timeout=start_timeout, cfg=cfg, mode=mode,
+                    extra=extra)
+
+
+def host_command(scenario_source: str, agent_ids: Sequence[str], *, run: str, out: str | Path,
+                 listen: Sequence[str] = (), connect: Sequence[str] = (), speed: float | None = None,
+                 duration: float | None = None, start_timeout: float | None = None, cfg: Sequence[str] = (),
+                 mode: str | None = None, extra: Sequence[str] = ()) -> list[str]:
+    """``["host", "--scenario", scenario_source, "--agents", "a,b,...", ...]``: many agents in one process, with
+    the flags of :func:`agent_command` (one Zenoh session for all of them)."""
+    if isinstance(agent_ids, str) or not agent_ids or not all(isinstance(a, str) and a for a in agent_ids):
+        raise ValueError(f"agent_ids must be a non-empty sequence of non-empty strings, got {agent_ids!r}")
+    return _command(HOST, scenario_source, ("agent_ids", "--agents", ",".join(agent_ids)), run=run, out=out,
+                    listen=listen, connect=connect, speed=speed, duration=duration, start_timeout=start_timeout,
+                    cfg=cfg, mode=mode, extra=extra)
+
+
+def _command(sub: str, scenario_source: str, who: tuple[str, str, str], *, run: str, out: str | Path,
+             listen: Sequence[str], connect: Sequence[str], speed: float | None, duration: float | None,
+             start_timeout: float | None, cfg: Sequence[str], mode: str | None, extra: Sequence[str]) -> list[str]:
+    """The arguments of ``sub``; ``who`` is (parameter name, flag, value) of the agent(s) it runs."""
+    for name, value in (("scenario_source", scenario_source), (who[0], who[2]), ("run", run)):
         if not isinstance(value, str) or not value:
             raise ValueError(f"{name} must be a non-empty string, got {value!r}")
-    args = [AGENT, "--scenario", scenario_source, "--id", agent_id, "--run", run, "--out", str(out)]
+    args = [sub, "--scenario", scenario_source, who[1], who[2], "--run", run, "--out", str(out)]
     if start_timeout is not None:
         args += ["--start-timeout", _number(start_timeout)]
     if mode is not None:

@@ -15,8 +15,9 @@ from pathlib import Path
 from typing import Any
 
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
-from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
+from lftrack.agents.runtime.command import agent_command, agent_scenario_file, host_command, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
+from lftrack.agents.runtime.host import group_mesh, host_groups, link_group_logs, per_agent
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.scenarios import Scenario
@@ -38,12 +39,16 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
     return {a: sorted(endpoints[b] for b in peers if order[b] > order[a]) for a, peers in links.items()}
 
 
-async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
+async def _spawn(source: Path, agent: str | list[str], *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float, seed: int) -> asyncio.subprocess.Process:
-    log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
-    args = python_command(agent_command(str(source), agent, run=run, out=out / "agents", listen=[listen],
-                                        connect=connect, speed=speed, duration=duration,
-                                        extra=["--seed", str(seed)] if seed else ()))
+    """One process: ``lftrack agent`` for an agent, ``lftrack host`` for a list of several (logs/<first>.log)."""
+    if isinstance(agent, list) and len(agent) == 1:
+        agent = agent[0]
+    log = open(out / "logs" / f"{agent if isinstance(agent, str) else agent[0]}.log", "wb")  # noqa: SIM115
+    command: Any = agent_command if isinstance(agent, str) else host_command
+    args = python_command(command(str(source), agent, run=run, out=out / "agents", listen=[listen],
+                                  connect=connect, speed=speed, duration=duration,
+                                  extra=["--seed", str(seed)] if seed else ()))
     try:
         return await asyncio.create_subprocess_exec(*args, stdin=asyncio.subprocess.DEVNULL, stdout=log,
                                                     stderr=asyncio.subprocess.STDOUT, start_new_session=True)
@@ -73,19 +78,24 @@ async def _stop_all(procs: dict[str, asyncio.subprocess.Process], grace: float) 
 
 
 async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float, seed: int = 0,
-                 presence_timeout: float = 60.0) -> dict[str, Any]:
-    """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events)."""
+                 presence_timeout: float = 60.0, groups: list[list[str]] | None = None) -> dict[str, Any]:
+    """Run ``scenario`` as real processes, one per agent or one per group of ``groups`` (named by its first
+    agent, see :mod:`~lftrack.agents.runtime.host`); returns what the launcher saw (exit codes per agent,
+    presence events)."""
     from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
     source = agent_scenario_file(scenario, out / "agents")  # the scenario as it is, also if built in Python
-    endpoints = {a: free_tcp_endpoint() for a in scenario.agent_ids}
-    dials = mesh(scenario, endpoints)
+    groups = groups or [[a] for a in scenario.agent_ids]
+    endpoints = {g[0]: free_tcp_endpoint() for g in groups}
+    dials = group_mesh(scenario, groups, endpoints)
     procs: dict[str, asyncio.subprocess.Process] = {}
     try:
-        for agent in scenario.agent_ids:
-            procs[agent] = await _spawn(source, agent, run=run, listen=endpoints[agent], connect=dials[agent],
-                                        out=out, speed=speed, duration=duration, seed=seed)
+        for group in groups:
+            procs[group[0]] = await _spawn(source, group, run=run, listen=endpoints[group[0]],
+                                           connect=dials[group[0]], out=out, speed=speed, duration=duration,
+                                           seed=seed)
+            link_group_logs(out / "logs", group)
         loop = asyncio.get_running_loop()
         transport = ZenohTransport.open(ZenohOptions(connect=list(endpoints.values())), loop)
         try:
@@ -94,7 +104,7 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
             await coordinator.wait_present(presence_timeout, procs)
             presence_s = time.monotonic() - started
             await coordinator.start_and_follow()
-            codes = await _stop_all(procs, grace=10.0)  # agents end by themselves; the coordinator stays up
+            codes = per_agent(await _stop_all(procs, grace=10.0), groups)  # agents end by themselves
         finally:
             transport.close()
         return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0}
@@ -104,17 +114,22 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
 
 
 def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, duration: float | None = None,
-               run: str | None = None, seed: int = 0) -> dict[str, Any]:
+               run: str | None = None, seed: int = 0, agents_per_process: int | str = 1,
+               groups: list[list[str]] | None = None) -> dict[str, Any]:
     """``lftrack run``: launch, then write the run directory. Returns the metrics.
 
-    ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs."""
+    ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs.
+    ``agents_per_process`` (an integer or ``"auto"``) or explicit ``groups`` put several agents in one process
+    (:mod:`~lftrack.agents.runtime.host`)."""
+    groups = groups or host_groups(scenario.agent_ids, agents_per_process)
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = run or f"run{int(time.time() * 1000) % 10**9}"
     require_fresh_telemetry(out)
     with RunDir(out, "run") as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
-        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed)))
+        seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed,
+                                                groups=groups)))
         failed = {a: code for a, code in seen["exit_codes"].items() if code != 0}
         if failed:
             raise RuntimeError(f"agent process(es) failed with exit codes {failed}; their logs:\n"
@@ -124,7 +139,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
         missing = sorted(a for a in scenario.agent_ids if not any(r.get("k") == "tick" for r in records.get(a, [])))
         if missing:
             raise RuntimeError(f"no telemetry from {missing}; see {out / 'logs'}")
-        extra = {"launcher": {**seen, "speed": speed, "run": run}}
+        extra = {"launcher": {**seen, "speed": speed, "run": run, "processes": len(groups)}}
         return write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
                                      extra=extra)
 

@@ -32,7 +32,7 @@ from lftrack.transport.faults import FaultyTransport, fault_seed
 from lftrack.transport.keys import control_key, coordinator_key
 from lftrack.transport.wire import StartMessage, decode_start
 
-__all__ = ["AgentOptions", "StartListener", "StartTimeout", "agent_main"]
+__all__ = ["AgentOptions", "StartListener", "StartTimeout", "agent_main", "check_agent_ids", "serve_agent"]
 
 _log = logging.getLogger("lftrack.agent")
 
@@ -89,19 +89,35 @@ class AgentOptions:
     seed: int = 0
 
 
+def check_agent_ids(scenario: Scenario, agent_ids: list[str]) -> None:
+    """``ValueError`` naming the ids that are not agents of ``scenario``."""
+    unknown = [a for a in agent_ids if a not in scenario.agent_ids]
+    if unknown:
+        raise ValueError(f"agent id(s) {unknown} not in scenario {scenario.name}: {scenario.agent_ids}")
+
+
 async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any) -> int:
-    """Run one agent to the end; returns a process exit code."""
+    """Run one agent to the end in its own Zenoh session; returns a process exit code."""
     from lftrack.transport.zenoh_link import ZenohTransport
 
-    if opts.agent_id not in scenario.agent_ids:
-        raise ValueError(f"agent id {opts.agent_id!r} is not in scenario {scenario.name}: {scenario.agent_ids}")
+    check_agent_ids(scenario, [opts.agent_id])
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    transport = ZenohTransport.open(zenoh_options, loop)
+    try:
+        return await serve_agent(scenario, opts, transport, stop)
+    finally:
+        transport.close()
+
+
+async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, stop: asyncio.Event) -> int:
+    """One agent over an open ``transport`` (its own session, or its share of a host's): announce itself, wait
+    for the start, run to the end, ``stop`` or divergence. Returns its exit code; the caller closes ``transport``."""
+    loop = asyncio.get_running_loop()
     started: asyncio.Future[StartMessage] = loop.create_future()
     on_start = StartListener(opts.agent_id, started)
-    transport = ZenohTransport.open(zenoh_options, loop)
     try:
         coordinator_seen = False
 
@@ -167,4 +183,3 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
         if on_start.rejected:
             _log.warning("%s: ignored %d invalid start message(s) in all, by reason: %s", opts.agent_id,
                          on_start.rejected.total(), dict(on_start.rejected))
-        transport.close()

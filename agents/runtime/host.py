@@ -1,0 +1,120 @@
+"""``lftrack host``: many agents in one process — one asyncio loop, one Zenoh session, each agent as it is alone.
+
+Every hosted agent is :func:`~lftrack.agents.runtime.process.serve_agent` over its own share of the session
+(:meth:`~lftrack.transport.zenoh_link.ZenohTransport.share`): its own inbox subscription, liveliness token,
+start listener, faults (:class:`~lftrack.transport.faults.FaultyTransport` on its outgoing links), tick plan and
+telemetry file. Keys, payloads and timing are those of an agent process, so its neighbours cannot tell the
+difference; an agent that ends (the run's end, divergence) undeclares its token and subscriptions as a process
+that exits would. Zenoh delivers a publication to the subscribers of its own session, so hosted neighbours talk
+through the same session (``tests/transport/test_zenoh_link.py`` checks it).
+
+The launcher groups agents per process (:func:`groups_of`) and connects the hosts' sessions along the graph
+(:func:`group_mesh`); ``lftrack compose --agents-per-container`` groups them per container the same way.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import signal
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from lftrack.agents.runtime.process import AgentOptions, check_agent_ids, serve_agent
+from lftrack.scenarios import Scenario
+
+__all__ = ["ALONE_UP_TO", "group_mesh", "groups_of", "host_groups", "host_main", "link_group_logs", "per_agent"]
+
+_log = logging.getLogger("lftrack.host")
+
+ALONE_UP_TO = 16  # "auto": up to this many agents each gets its own process (measured: bench/agent_host.py)
+
+
+def groups_of(agent_ids: Sequence[str], per_process: int) -> list[list[str]]:
+    """``agent_ids`` in scenario order, ``per_process`` to a group (the last may be smaller)."""
+    if isinstance(per_process, bool) or not isinstance(per_process, int) or per_process < 1:
+        raise ValueError(f"agents per process must be an integer >= 1, got {per_process!r}")
+    ids = list(agent_ids)
+    return [ids[k:k + per_process] for k in range(0, len(ids), per_process)]
+
+
+def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: int | None = None) -> list[list[str]]:
+    """The processes of a run: :func:`groups_of` ``per_process``; ``"auto"``: one process per agent up to
+    :data:`ALONE_UP_TO` agents, else one process per core (``cores``, default ``os.cpu_count()``)."""
+    if per_process == "auto":
+        n, cores = len(agent_ids), cores or os.cpu_count() or 1
+        per_process = 1 if n <= ALONE_UP_TO else math.ceil(n / cores)
+    if isinstance(per_process, str):
+        raise ValueError(f"agents per process must be an integer >= 1 or 'auto', got {per_process!r}")
+    return groups_of(agent_ids, per_process)
+
+
+def per_agent(codes: Mapping[str, int | None], groups: Sequence[Sequence[str]]) -> dict[str, int | None]:
+    """Exit codes per process (named by its group's first agent) as exit codes per agent."""
+    return {a: codes[g[0]] for g in groups for a in g}
+
+
+def link_group_logs(logs: Path, group: Sequence[str]) -> None:
+    """``logs/<agent>.log`` for every agent of a hosted ``group``: a link to the host's log, ``<first>.log``."""
+    for agent in group[1:]:
+        link = logs / f"{agent}.log"
+        link.unlink(missing_ok=True)
+        link.symlink_to(f"{group[0]}.log")
+
+
+def group_mesh(scenario: Scenario, groups: Sequence[Sequence[str]],
+               endpoints: Mapping[str, str]) -> dict[str, list[str]]:
+    """Who connects to whom when agents share sessions: group ``g`` (named by its first agent, with endpoint
+    ``endpoints[g]``) dials each later group holding a neighbour of one of its agents — one link per pair of
+    sessions, as :func:`~lftrack.agents.runtime.launch.mesh` gives one per pair of agents."""
+    from lftrack.agents.runtime.launch import mesh
+
+    names = [g[0] for g in groups]
+    where = {a: k for k, g in enumerate(groups) for a in g}
+    if sorted(where) != sorted(scenario.agent_ids) or sum(map(len, groups)) != len(where):
+        raise ValueError(f"groups {groups} must hold every agent of {scenario.name} exactly once")
+    linked: dict[int, set[int]] = {k: set() for k in range(len(groups))}
+    for a, dials in mesh(scenario, {a: a for a in scenario.agent_ids}).items():  # the agents each agent dials
+        for b in dials:
+            i, j = sorted((where[a], where[b]))
+            if i != j:
+                linked[i].add(j)
+    return {names[i]: [endpoints[names[j]] for j in sorted(js)] for i, js in linked.items()}
+
+
+async def host_main(scenario: Scenario, agents: Sequence[AgentOptions], zenoh_options: Any) -> int:
+    """Run ``agents`` (one :class:`AgentOptions` each) on one session until every one ended; returns the
+    process exit code: 0 if all ended well, else the largest of their codes. An agent that raised (no start
+    message, say) is logged; the first such error is raised once every agent has ended."""
+    from lftrack.transport.zenoh_link import ZenohTransport
+
+    check_agent_ids(scenario, [o.agent_id for o in agents])
+    if len({o.agent_id for o in agents}) != len(agents):
+        raise ValueError(f"an agent is hosted twice: {[o.agent_id for o in agents]}")
+    loop = asyncio.get_running_loop()
+    stops = [asyncio.Event() for _ in agents]
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, lambda: [s.set() for s in stops])
+    session = ZenohTransport.open(zenoh_options, loop)
+    try:
+        async def one(opts: AgentOptions, stop: asyncio.Event) -> int:
+            transport = session.share()
+            try:
+                return await serve_agent(scenario, opts, transport, stop)
+            finally:
+                transport.close()
+
+        results = await asyncio.gather(*(one(o, s) for o, s in zip(agents, stops, strict=True)),
+                                       return_exceptions=True)
+    finally:
+        session.close()
+    errors = [(o.agent_id, r) for o, r in zip(agents, results, strict=True) if isinstance(r, BaseException)]
+    for agent, exc in errors:
+        _log.error("%s: %s: %s", agent, type(exc).__name__, exc)
+    if errors:
+        raise errors[0][1]
+    codes = [int(r) for r in results if not isinstance(r, BaseException)]
+    return max(codes, default=0)
