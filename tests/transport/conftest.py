@@ -7,9 +7,10 @@ from collections.abc import AsyncIterator
 
 import pytest
 import pytest_asyncio
-from transport_testkit import FaultyNetwork, MemoryNetwork, Network, ZenohNetwork
+from transport_testkit import FaultyNetwork, MemoryNetwork, Network, SharedZenohNetwork, ZenohNetwork
 
-_NETWORKS = {"memory": MemoryNetwork, "faulty": FaultyNetwork, "zenoh": ZenohNetwork}
+_NETWORKS = {"memory": MemoryNetwork, "faulty": FaultyNetwork, "zenoh": ZenohNetwork,
+             "zenoh-shared": SharedZenohNetwork}
 
 
 @pytest_asyncio.fixture(params=list(_NETWORKS))

@@ -17,8 +17,8 @@ from typing import Any
 import pytest
 from transport_testkit import Recorder
 
-from lftrack.transport.errors import BrokenTransportError
-from lftrack.transport.keys import data_key, inbox_key
+from lftrack.transport.errors import BrokenTransportError, ClosedTransportError
+from lftrack.transport.keys import alive_key, alive_pattern, data_key, inbox_key
 from lftrack.transport.zenoh_link import (
     DEFAULT_ZENOH_RUNTIME,
     TUNED_CONFIG,
@@ -112,6 +112,58 @@ async def test_reliable_publish_reaches_subscribers() -> None:
     finally:
         a.close()
         b.close()
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(30)
+async def test_a_session_delivers_to_its_own_subscribers() -> None:
+    """What an agent host relies on: hosted neighbours hear each other through their one session."""
+    t = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()]), asyncio.get_running_loop())
+    try:
+        rec = Recorder()
+        t.subscribe(inbox_key("z", "f1"), rec)
+        key = data_key("z", "leader", "f1")
+        await rec.wait(lambda calls: bool(calls), poke=lambda: t.publish(key, b"estimate"))
+        assert rec.calls[0] == (key, b"estimate")
+    finally:
+        t.close()
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(30)
+async def test_shares_of_a_session_hold_their_own_tokens_and_subscriptions() -> None:
+    """Seen from another session (a coordinator, a remote agent), each share behaves as a process of its own:
+    its token appears, and goes when the share closes while the session and the other shares live on."""
+    loop = asyncio.get_running_loop()
+    endpoint = free_tcp_endpoint()
+    host = ZenohTransport.open(ZenohOptions(listen=[endpoint]), loop)
+    other = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()], connect=[endpoint]), loop)
+    f1, f2 = host.share(), host.share()
+    try:
+        tokens, inbox1, inbox2 = Recorder(), Recorder(), Recorder()
+        other.watch_tokens(alive_pattern("z"), tokens)
+        f1.declare_token(alive_key("z", "f1"))
+        f2.declare_token(alive_key("z", "f2"))
+        await tokens.wait(lambda calls: {(alive_key("z", a), True) for a in ("f1", "f2")} <= set(calls))
+        f1.subscribe(inbox_key("z", "f1"), inbox1)
+        f2.subscribe(inbox_key("z", "f2"), inbox2)
+        await inbox1.wait(lambda calls: bool(calls), poke=lambda: other.publish(data_key("z", "leader", "f1"), b"a"))
+        await inbox2.wait(lambda calls: bool(calls), poke=lambda: f1.publish(data_key("z", "f1", "f2"), b"b"))
+        assert {c[1] for c in inbox1.calls} == {b"a"} and {c[1] for c in inbox2.calls} == {b"b"}
+        assert f1.statistics().published >= 1 and host.statistics().published == 0  # counters per share
+        f1.close()
+        await tokens.wait(lambda calls: (alive_key("z", "f1"), False) in calls)
+        assert (alive_key("z", "f2"), False) not in tokens.calls
+        seen = len(inbox2.calls)
+        await inbox2.wait(lambda calls: len(calls) > seen, poke=lambda: other.publish(data_key("z", "leader", "f2"),
+                                                                                      b"c"))
+        with pytest.raises(ClosedTransportError):
+            f1.publish(data_key("z", "f1", "f2"), b"x")
+    finally:
+        f1.close()
+        f2.close()
+        host.close()
+        other.close()
 
 
 EXIT_SCRIPT = """

@@ -14,7 +14,7 @@ from typing import Any, Protocol
 from lftrack.transport.base import Transport
 from lftrack.transport.memory import MemoryBus
 
-__all__ = ["FaultyNetwork", "MemoryNetwork", "Network", "Recorder", "ZenohNetwork"]
+__all__ = ["FaultyNetwork", "MemoryNetwork", "Network", "Recorder", "SharedZenohNetwork", "ZenohNetwork"]
 
 
 class Network(Protocol):
@@ -95,6 +95,29 @@ class ZenohNetwork:
     def close_all(self) -> None:
         for transport in self._opened:
             transport.close()
+
+
+class SharedZenohNetwork:
+    """Shares of ONE zenoh session (``ZenohTransport.share``), as an agent host gives its agents: the contract
+    must hold between them as between sessions (delivery within the session, tokens per share)."""
+
+    kind = "zenoh-shared"
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        from lftrack.transport.zenoh_link import ZenohOptions, ZenohTransport, free_tcp_endpoint
+
+        self._session = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()]), loop)
+        self._opened: list[Transport] = []
+
+    def open(self) -> Transport:
+        transport = self._session.share()
+        self._opened.append(transport)
+        return transport
+
+    def close_all(self) -> None:
+        for transport in self._opened:
+            transport.close()
+        self._session.close()
 
 
 class Recorder:
