@@ -231,7 +231,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else None
     text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out,
-                        pythonpath=args.pythonpath)
+                        pythonpath=args.pythonpath, per_container=args.agents_per_container)
     if out is None:
         sys.stdout.write(text)
     else:
@@ -282,16 +282,23 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _agents_per_process(text: str) -> int | str:
     if text == "auto":
         return text
     try:
-        value = int(text)
-    except ValueError:
+        return _count(text)
+    except argparse.ArgumentTypeError:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1 or 'auto', got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1 or 'auto', got {text!r}")
-    return value
 
 
 def _bound(text: str) -> float | None:
@@ -423,6 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the file here instead of printing it")
     p.add_argument("--pythonpath", type=_folder, help="folder of algorithm plug-ins the scenario names (module:NAME): "
                    "mounted read-only into every container and put on PYTHONPATH")
+    p.add_argument("--agents-per-container", type=_count, default=1, metavar="K",
+                   help="K agents per container on one Zenoh session (`lftrack host`; services host1, host2, ...); "
+                        "default 1, one container per agent")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")

@@ -95,3 +95,29 @@ def test_docker_compose_accepts_the_file() -> None:
         out = subprocess.run(["docker-compose", "-f", str(COMPOSE_FILE), *profile, "config", "-q"],
                              capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
         assert out.returncode == 0, out.stderr
+
+
+@pytest.mark.parametrize("per_container", [2, 4, 7])
+def test_agents_grouped_per_container(per_container: int) -> None:
+    """``--agents-per-container K``: services host1.. run `lftrack host` for K agents each (every agent once, in
+    scenario order); hosts dial each host holding a neighbour once, the collector dials and waits for every host."""
+    scenario = scenarios.load("plane-random-20")
+    text = compose_file("plane-random-20", per_container=per_container)
+    services = _services(text)
+    hosts = [s for s in services if s not in ("collector", "router")]
+    assert hosts == [f"host{k + 1}" for k in range(-(-len(scenario.agent_ids) // per_container))]
+    members = {h: re.search(r'--agents, "?([a-z0-9,]+)"?,', services[h]).group(1).split(",") for h in hosts}
+    assert [a for h in hosts for a in members[h]] == list(scenario.agent_ids)
+    assert all(len(m) <= per_container for m in members.values())
+    assert "lftrack host " in text and "lftrack agent " not in text and "--id," not in text
+    where = {a: h for h, m in members.items() for a in m}
+    g = scenario.graph
+    pairs = {frozenset((g.ids[i], g.ids[j])) for i, j, _ in g.edges}
+    pairs |= {frozenset(("leader", g.ids[i])) for i in range(g.n) if g.b[i] > 0}
+    talk = {frozenset(where[a] for a in p) for p in pairs if len({where[a] for a in p}) == 2}
+    links = [frozenset((h, d)) for h in hosts for d in _dials(services[h])]
+    assert set(links) == talk and len(links) == len(talk)  # one link per pair of neighbouring hosts
+    for h in hosts:
+        assert sorted(_depends(services[h])) == sorted(_dials(services[h]))
+    assert sorted(_dials(services["collector"])) == sorted(_depends(services["collector"])) == sorted(hosts)
+    assert f"--agents-per-container {per_container}`" in text
