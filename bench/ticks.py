@@ -44,8 +44,9 @@ def _dump(data: dict[str, Any], prefix: str = "") -> str:
     return "\n".join(out) + "\n"
 
 
-def measure(scenario: scenarios.Scenario, out: Path, duration: float) -> dict[str, Any]:
-    metrics = run_to_dir(scenario, out, speed=1.0, duration=duration)
+def measure(scenario: scenarios.Scenario, out: Path, duration: float, **launch: Any) -> dict[str, Any]:
+    """Tick timing of one real run (``launch``: more keywords of :func:`run_to_dir`, e.g. ``agents_per_process``)."""
+    metrics = run_to_dir(scenario, out, speed=1.0, duration=duration, **launch)
     agents = metrics["network"]["agents"]
     ticks = sum(a["ticks"] for a in agents.values())
     missed = sum(a["missed_ticks"] for a in agents.values())

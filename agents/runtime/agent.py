@@ -20,7 +20,7 @@ with ``b_i > 0``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, NamedTuple, Protocol
 
@@ -364,15 +364,20 @@ class LeaderCore:
         return CoreStatistics(0, 0, 0, self._late)
 
 
-def cores_for(scenario: Scenario, run: str) -> dict[str, FollowerCore | LeaderCore]:
-    """One core per agent of ``scenario``: ``{"leader": LeaderCore, "f1": FollowerCore, ...}``."""
+def cores_for(scenario: Scenario, run: str,
+              only: Collection[str] | None = None) -> dict[str, FollowerCore | LeaderCore]:
+    """One core per agent of ``scenario``: ``{"leader": LeaderCore, "f1": FollowerCore, ...}``; with ``only``, the
+    cores of those agents (an agent process builds its own, not the whole run's)."""
     g, alg = scenario.graph, scenario.algorithm
     ids = g.ids
     rt = scenario.runtime
-    cores: dict[str, FollowerCore | LeaderCore] = {
-        "leader": LeaderCore(run, scenario.leader, alg.leader_fields, dict(zip(ids, g.b, strict=True)),
-                             period=1.0 / rt.rate_of("leader"))}
+    cores: dict[str, FollowerCore | LeaderCore] = {}
+    if only is None or "leader" in only:
+        cores["leader"] = LeaderCore(run, scenario.leader, alg.leader_fields, dict(zip(ids, g.b, strict=True)),
+                                     period=1.0 / rt.rate_of("leader"))
     for i, fid in enumerate(ids):
+        if only is not None and fid not in only:
+            continue
         nbrs = {ids[j]: w for j, w in g.neighbours(i).items()}
         v = None if scenario.v_init is None else scenario.v_init[i]
         cores[fid] = FollowerCore(run, fid, alg, scenario.params.for_follower(i), g.b[i], nbrs,

@@ -157,7 +157,7 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
         plan = TickPlan(t0=start["t0"], rate_hz=rt.rate_of(opts.agent_id), duration=start["duration"],
                         speed=start["speed"], jitter=rt.jitter, offset=faults.clock_offset(opts.agent_id),
                         seed=opts.seed * 1000 + index)
-        core = cores_for(scenario, opts.run)[opts.agent_id]
+        core = cores_for(scenario, opts.run, only={opts.agent_id})[opts.agent_id]
         with TelemetryWriter(opts.out / f"{opts.agent_id}.telemetry") as telemetry:
             telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, "run": opts.run,
                              **start})

@@ -85,3 +85,13 @@ def test_run_takes_agents_per_process() -> None:
         with pytest.raises(SystemExit):
             build_parser().parse_args(["run", "x", "--agents-per-process", bad])
 
+
+
+def test_an_agent_builds_only_its_own_core() -> None:
+    from lftrack.agents.runtime.agent import cores_for
+
+    every = cores_for(PLANE, "r")
+    for agent in ("leader", "f7"):
+        own = cores_for(PLANE, "r", only={agent})
+        assert list(own) == [agent]
+        assert (own[agent].senders, own[agent].targets) == (every[agent].senders, every[agent].targets)

@@ -1,0 +1,99 @@
+"""How many agents one 2-core machine holds at 50 Hz: agent hosts (K agents per process) vs a process per agent.
+
+A random connected graph of N followers (a seeded spanning tree plus N/2 chords) and the leader, every agent at
+50 Hz, speed 1. For each (N, K): the share of ticks on time (tick started within half a period of its slot, skipped
+slots count as late; metrics.json ``network.agents.*.on_time_fraction``, weighted by slots), the worst agent's, and
+the CPU the agent processes used (user + system of the children, start-up included) per agent per simulated second
+and per tick. The process-per-agent baseline (K = 1) runs in the same command, so results compare as ratios.
+For each K the largest N with >= 98% of ticks on time is reported (N grows until a run misses it).
+
+    python bench/agent_host.py [--duration 10] [--baseline 26] [--hosts 2:50,100,150 --hosts 0:100,200]
+        --hosts K:N1,N2,...   K agents per process (0: "auto", one host per core), follower counts to try
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from ticks import _dump, measure
+
+from lftrack import scenarios
+from lftrack.agents.runtime.host import host_groups
+
+
+def random_scenario(tmp: Path, followers: int, rate: float = 50.0) -> scenarios.Scenario:
+    data = tomllib.loads(Path(scenarios.shipped()["paper-first-order"]).read_text())
+    data["name"] = f"random-{followers}"
+    data["runtime"] = {"rate_hz": rate}
+    data["graph"] = {"builder": "random", "followers": followers, "extra_edges": followers // 2, "seed": 1,
+                     "leader_to": [1]}
+    data["initial"] = {"x": [0.0] + [float((i % 7) - 3) for i in range(followers)]}
+    path = tmp / f"random-{followers}.toml"
+    path.write_text(_dump(data))
+    return scenarios.load(path)
+
+
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def one(tmp: Path, followers: int, per_process: int | str, duration: float) -> dict[str, Any]:
+    scenario = random_scenario(tmp, followers)
+    processes = len(host_groups(scenario.agent_ids, per_process))
+    load = os.getloadavg()[0]
+    cpu, wall = _children_cpu(), time.monotonic()
+    row = measure(scenario, tmp / f"n{followers}-k{per_process}", duration, agents_per_process=per_process)
+    cpu, wall = _children_cpu() - cpu, time.monotonic() - wall
+    ticks = row["achieved_ratio"] * row["agents"] * row["rate_hz"] * duration
+    return {**row, "followers": followers, "per_process": per_process, "processes": processes,
+            "cpu_s": cpu, "wall_s": wall, "cpu_per_agent_per_sim_s": cpu / (row["agents"] * duration),
+            "cpu_us_per_tick": 1e6 * cpu / max(ticks, 1), "load_before": load, "load_after": os.getloadavg()[0]}
+
+
+def _print(row: dict[str, Any]) -> None:
+    print(f"| {row['followers']} | {row['per_process']} | {row['processes']} | {100 * row['on_time_fraction']:.2f}% |"
+          f" {100 * row['worst_agent_on_time']:.2f}% | {row['achieved_ratio']:.3f} |"
+          f" {1e3 * row['cpu_per_agent_per_sim_s']:.1f} | {row['cpu_us_per_tick']:.0f} |"
+          f" {row['load_before']:.1f} / {row['load_after']:.1f} |", flush=True)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--baseline", default="25", help="follower counts for one process per agent ('' to skip)")
+    p.add_argument("--hosts", action="append", default=[], help="K:N1,N2,... (K = 0: auto)")
+    p.add_argument("--json")
+    args = p.parse_args()
+    plans = [(1, args.baseline)] + [tuple(h.split(":", 1)) for h in args.hosts]
+    results: dict[str, Any] = {"rows": [], "largest_n_98pct": {}}
+    print("| followers N | agents / process K | processes | on time | worst agent | achieved / nominal |"
+          " CPU ms per agent per sim s | CPU µs per tick | load 1 min before / after |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp_name:
+        for k_text, counts in plans:
+            k: int | str = "auto" if str(k_text) == "0" else int(k_text)
+            best = 0
+            for n in (int(v) for v in counts.split(",") if v):
+                row = one(Path(tmp_name), n, k, args.duration)
+                results["rows"].append(row)
+                _print(row)
+                if row["on_time_fraction"] < 0.98:
+                    break
+                best = n
+            results["largest_n_98pct"][str(k)] = best
+            print(f"K = {k}: largest N with >= 98% of ticks on time: {best} followers", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
