@@ -3,9 +3,10 @@
 A random connected graph of N followers (a seeded spanning tree plus N/2 chords) and the leader, every agent at
 50 Hz, speed 1. For each (N, K): the share of ticks on time (tick started within half a period of its slot, skipped
 slots count as late; metrics.json ``network.agents.*.on_time_fraction``, weighted by slots), the worst agent's, and
-the CPU the agent processes used (user + system of the children, start-up included) per agent per simulated second
-and per tick. The process-per-agent baseline (K = 1) runs in the same command, so results compare as ratios.
-For each K the largest N with >= 98% of ticks on time is reported (N grows until a run misses it).
+the CPU the agent processes used while the run went on (user + system, sampled from /proc, start-up and shutdown
+left out) in cores, per agent per simulated second and per tick, and in all (start-up included). The
+process-per-agent baseline (K = 1) runs in the same command, so results compare as ratios.
+For each K the largest N tried with >= 98% of ticks on time is reported (every N given is run).
 
     python bench/agent_host.py [--duration 10] [--baseline 26] [--hosts 2:50,100,150 --hosts 0:100,200]
         --hosts K:N1,N2,...   K agents per process (0: "auto", one host per core), follower counts to try
@@ -18,6 +19,7 @@ import json
 import os
 import resource
 import tempfile
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -46,23 +48,68 @@ def _children_cpu() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+_TICK = os.sysconf("SC_CLK_TCK")
+
+
+def _live_children_cpu() -> float:
+    """CPU seconds (user + system) used so far by the live child processes of this one (the agents)."""
+    me, total = str(os.getpid()), 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if fields[1] == me:  # ppid; utime, stime are fields 14 and 15 of stat (11, 12 after the name)
+            total += (int(fields[11]) + int(fields[12])) / _TICK
+    return total
+
+
+class _Sampler(threading.Thread):
+    """(epoch s, children's CPU s) every ``every`` s while a run goes on, for the CPU rate of its steady part."""
+
+    def __init__(self, every: float = 0.5) -> None:
+        super().__init__(daemon=True)
+        self.every, self.samples, self.done = every, [], threading.Event()
+
+    def run(self) -> None:
+        while not self.done.wait(self.every):
+            self.samples.append((time.time(), _live_children_cpu()))
+
+    def rate(self, start: float, end: float) -> float:
+        """CPU s per wall s between ``start`` and ``end`` (epoch s), from the samples closest inside."""
+        inside = [(t, c) for t, c in self.samples if start <= t <= end]
+        if len(inside) < 2:
+            return float("nan")
+        (t1, c1), (t2, c2) = inside[0], inside[-1]
+        return (c2 - c1) / (t2 - t1)
+
+
 def one(tmp: Path, followers: int, per_process: int | str, duration: float) -> dict[str, Any]:
     scenario = random_scenario(tmp, followers)
     processes = len(host_groups(scenario.agent_ids, per_process))
     load = os.getloadavg()[0]
     cpu, wall = _children_cpu(), time.monotonic()
-    row = measure(scenario, tmp / f"n{followers}-k{per_process}", duration, agents_per_process=per_process)
+    sampler = _Sampler()
+    sampler.start()
+    out = tmp / f"n{followers}-k{per_process}"
+    try:
+        row = measure(scenario, out, duration, agents_per_process=per_process)
+    finally:
+        sampler.done.set()
     cpu, wall = _children_cpu() - cpu, time.monotonic() - wall
-    ticks = row["achieved_ratio"] * row["agents"] * row["rate_hz"] * duration
+    t0 = json.loads((out / "metrics.json").read_text())["launcher"]["t0"]
+    steady = sampler.rate(t0 + 1.0, t0 + duration - 0.5)  # the run itself, without start-up and shutdown
+    ticks_per_s = row["achieved_ratio"] * row["agents"] * row["rate_hz"]
     return {**row, "followers": followers, "per_process": per_process, "processes": processes,
-            "cpu_s": cpu, "wall_s": wall, "cpu_per_agent_per_sim_s": cpu / (row["agents"] * duration),
-            "cpu_us_per_tick": 1e6 * cpu / max(ticks, 1), "load_before": load, "load_after": os.getloadavg()[0]}
+            "cpu_s_total": cpu, "wall_s": wall, "cpu_rate": steady,
+            "cpu_per_agent_per_sim_s": steady / row["agents"], "cpu_us_per_tick": 1e6 * steady / ticks_per_s,
+            "load_before": load, "load_after": os.getloadavg()[0]}
 
 
 def _print(row: dict[str, Any]) -> None:
     print(f"| {row['followers']} | {row['per_process']} | {row['processes']} | {100 * row['on_time_fraction']:.2f}% |"
-          f" {100 * row['worst_agent_on_time']:.2f}% | {row['achieved_ratio']:.3f} |"
-          f" {1e3 * row['cpu_per_agent_per_sim_s']:.1f} | {row['cpu_us_per_tick']:.0f} |"
+          f" {100 * row['worst_agent_on_time']:.2f}% | {row['achieved_ratio']:.3f} | {row['cpu_rate']:.2f} |"
+          f" {1e3 * row['cpu_per_agent_per_sim_s']:.1f} | {row['cpu_us_per_tick']:.0f} | {row['cpu_s_total']:.1f} |"
           f" {row['load_before']:.1f} / {row['load_after']:.1f} |", flush=True)
 
 
@@ -76,8 +123,8 @@ def main() -> None:
     plans = [(1, args.baseline)] + [tuple(h.split(":", 1)) for h in args.hosts]
     results: dict[str, Any] = {"rows": [], "largest_n_98pct": {}}
     print("| followers N | agents / process K | processes | on time | worst agent | achieved / nominal |"
-          " CPU ms per agent per sim s | CPU µs per tick | load 1 min before / after |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          " CPU cores used | CPU ms per agent per sim s | CPU µs per tick | CPU s in all | load 1 min before / after |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp_name:
         for k_text, counts in plans:
             k: int | str = "auto" if str(k_text) == "0" else int(k_text)
@@ -86,9 +133,8 @@ def main() -> None:
                 row = one(Path(tmp_name), n, k, args.duration)
                 results["rows"].append(row)
                 _print(row)
-                if row["on_time_fraction"] < 0.98:
-                    break
-                best = n
+                if row["on_time_fraction"] >= 0.98:
+                    best = max(best, n)
             results["largest_n_98pct"][str(k)] = best
             print(f"K = {k}: largest N with >= 98% of ticks on time: {best} followers", flush=True)
     if args.json:

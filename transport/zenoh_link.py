@@ -185,6 +185,16 @@ def _close_all_at_exit() -> None:
 threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
 
 
+def _direct(callback: Any) -> zenoh.handlers.Callback[Any]:
+    """``callback`` run on the zenoh thread that received the sample (``indirect=False``).
+
+    zenoh-python's default (``indirect=True``) starts one Python thread per subscriber and hands each sample to
+    it: for a host of many agents, hundreds of threads contending for the GIL, a thread switch per message. Our
+    callbacks only copy the bytes and hop to the loop, which is what a zenoh thread may do.
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 class ZenohTransport:
     """A :class:`lftrack.transport.base.Transport` over one zenoh session, delivering on ``loop``."""
 
@@ -258,7 +268,7 @@ class ZenohTransport:
                 with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
                     loop.call_soon_threadsafe(deliver, handler, str(sample.key_expr), sample.payload.to_bytes())
 
-        self._declare(lambda: self._res.session.declare_subscriber(key_expr, on_sample), key_expr)
+        self._declare(lambda: self._res.session.declare_subscriber(key_expr, _direct(on_sample)), key_expr)
 
     def declare_token(self, key: str) -> None:
         """Hold a liveliness token on ``key`` until :meth:`close`."""
@@ -281,7 +291,7 @@ class ZenohTransport:
                 loop.call_soon_threadsafe(deliver, handler, str(sample.key_expr), sample.kind == put)
 
         liveliness = self._res.session.liveliness()
-        self._declare(lambda: liveliness.declare_subscriber(key_expr, on_token, history=True), key_expr)
+        self._declare(lambda: liveliness.declare_subscriber(key_expr, _direct(on_token), history=True), key_expr)
 
     def _declare(self, declare: Any, key_expr: str) -> None:
         try:

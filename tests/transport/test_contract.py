@@ -8,6 +8,7 @@ within one sender's stream is what makes "nothing else arrived" checkable withou
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import pytest
 from transport_testkit import Network, Recorder
@@ -68,20 +69,24 @@ async def test_handlers_run_on_the_loop_thread_never_inside_publish(network: Net
     sender, receiver = network.open(), network.open()
     loop_thread = threading.get_ident()
     threads: list[int] = []
-    rec = Recorder()
+    remote, own = Recorder(), Recorder()
 
-    def handler(key: str, payload: bytes) -> None:
-        threads.append(threading.get_ident())
-        rec(key, payload)
+    def handler(rec: Recorder) -> Callable[[str, bytes], None]:
+        def record(key: str, payload: bytes) -> None:
+            threads.append(threading.get_ident())
+            rec(key, payload)
+        return record
 
     key = data_key(RUN, "leader", "f1")
-    receiver.subscribe(key, handler)
-    sender.subscribe(key, handler)  # a transport also hears its own publications
-    await route_up(sender, key, rec)
-    before = len(rec.calls)
+    receiver.subscribe(key, handler(remote))
+    sender.subscribe(key, handler(own))  # a transport also hears its own publications
+    await route_up(sender, key, remote)  # both routes: its own can be up long before the remote one
+    await route_up(sender, key, own)
+    before = len(remote.calls), len(own.calls)
     sender.publish(key, b"x")
-    assert len(rec.calls) == before  # delivery is scheduled, not re-entrant
-    await rec.wait(lambda calls: calls.count((key, b"x")) == 2)
+    assert (len(remote.calls), len(own.calls)) == before  # delivery is scheduled, not re-entrant
+    for rec in (remote, own):
+        await rec.wait(lambda calls: calls.count((key, b"x")) == 1)
     assert set(threads) == {loop_thread}
 
 
