@@ -1,8 +1,8 @@
 """Eclipse Zenoh transport; the only module of lftrack that imports ``zenoh``.
 
-zenoh-python 1.10 has no asyncio API: callbacks run on zenoh-owned threads, so each one here
-only copies the bytes out of the sample and hands them to the owner's loop with
-``loop.call_soon_threadsafe``; handlers run on the loop thread.
+zenoh-python 1.10 has no asyncio API: callbacks run on zenoh-owned threads (directly, ``indirect=False``),
+so each one here only copies the bytes out of the sample and hands them to the owner's loop
+(``loop.call_soon_threadsafe``, once per batch of samples); handlers run on the loop thread.
 
 :data:`TUNED_CONFIG` (unless a config file is given): multicast scouting off (explicit
 endpoints only); gossip off, so each pair of peers has exactly the one link its explicit endpoints make
@@ -35,6 +35,7 @@ import os
 import socket
 import threading
 import weakref
+from collections import deque
 from collections.abc import Mapping
 from contextlib import suppress
 from dataclasses import dataclass, field
@@ -185,6 +186,36 @@ def _close_all_at_exit() -> None:
 threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
 
 
+class _Handoff:
+    """Samples from zenoh threads to the loop: queued, and the loop woken once per batch, not once per sample.
+
+    ``put`` (any thread) appends and schedules :meth:`drain` only if none is pending; ``drain`` (the loop's
+    thread) first clears the flag, then runs what is queued, in arrival order: a sample queued while it runs
+    either is among those it runs or schedules the next drain. One per session, shared by its transports.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop, self._queue = loop, deque()
+        self._pending = False
+
+    def put(self, deliver: Any, *args: Any) -> None:
+        self._queue.append((deliver, args))
+        if not self._pending:
+            self._pending = True
+            with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
+                self._loop.call_soon_threadsafe(self.drain)
+
+    def drain(self) -> None:
+        self._pending = False
+        queue = self._queue
+        for _ in range(len(queue)):  # what came meanwhile waits for the drain it scheduled
+            deliver, args = queue.popleft()
+            try:
+                deliver(*args)
+            except Exception as exc:  # as the loop does for a failing callback: report, go on with the rest
+                self._loop.call_exception_handler({"message": "zenoh handler failed", "exception": exc})
+
+
 def _direct(callback: Any) -> zenoh.handlers.Callback[Any]:
     """``callback`` run on the zenoh thread that received the sample (``indirect=False``).
 
@@ -198,9 +229,11 @@ def _direct(callback: Any) -> zenoh.handlers.Callback[Any]:
 class ZenohTransport:
     """A :class:`lftrack.transport.base.Transport` over one zenoh session, delivering on ``loop``."""
 
-    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *, owns_session: bool = True) -> None:
+    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *, owns_session: bool = True,
+                 handoff: _Handoff | None = None) -> None:
         """Wrap an open session (use :meth:`open`); the transport owns and closes it (not a :meth:`share`)."""
         self._loop = loop
+        self._handoff = handoff or _Handoff(loop)
         self._res = _Resources(session, owns_session=owns_session)
         self._finalizer = weakref.finalize(self, self._res.release)
         self._closed = False
@@ -225,7 +258,7 @@ class ZenohTransport:
         agents one, so that an agent ending early looks to the others like a process ending.
         """
         self._check_open("share")
-        return ZenohTransport(self._res.session, self._loop, owns_session=False)
+        return ZenohTransport(self._res.session, self._loop, owns_session=False, handoff=self._handoff)
 
     @property
     def closed(self) -> bool:
@@ -261,12 +294,11 @@ class ZenohTransport:
         """Call ``handler(key, payload)`` on the loop for every sample matching ``key_expr``."""
         self._check_open("subscribe")
         validate_key_expr(key_expr)
-        loop, deliver, put = self._loop, self._deliver, zenoh.SampleKind.PUT
+        hand, deliver, put = self._handoff.put, self._deliver, zenoh.SampleKind.PUT
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh thread: copy out and hop, nothing else
             if sample.kind == put:
-                with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
-                    loop.call_soon_threadsafe(deliver, handler, str(sample.key_expr), sample.payload.to_bytes())
+                hand(deliver, handler, str(sample.key_expr), sample.payload.to_bytes())
 
         self._declare(lambda: self._res.session.declare_subscriber(key_expr, _direct(on_sample)), key_expr)
 
@@ -284,11 +316,10 @@ class ZenohTransport:
         """Report tokens matching ``key_expr``: the existing ones (history), then every change."""
         self._check_open("watch tokens")
         validate_key_expr(key_expr)
-        loop, deliver, put = self._loop, self._deliver_token, zenoh.SampleKind.PUT
+        hand, deliver, put = self._handoff.put, self._deliver_token, zenoh.SampleKind.PUT
 
         def on_token(sample: zenoh.Sample) -> None:  # zenoh thread: hop, nothing else
-            with suppress(RuntimeError):  # the loop is closed
-                loop.call_soon_threadsafe(deliver, handler, str(sample.key_expr), sample.kind == put)
+            hand(deliver, handler, str(sample.key_expr), sample.kind == put)
 
         liveliness = self._res.session.liveliness()
         self._declare(lambda: liveliness.declare_subscriber(key_expr, _direct(on_token), history=True), key_expr)
