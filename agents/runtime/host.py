@@ -30,7 +30,7 @@ __all__ = ["ALONE_UP_TO", "group_mesh", "groups_of", "host_groups", "host_main",
 
 _log = logging.getLogger("lftrack.host")
 
-ALONE_UP_TO = 16  # "auto": up to this many agents each gets its own process (measured: bench/agent_host.py)
+ALONE_UP_TO = 16  # "auto": up to this many agents each keeps its own process (as before hosts; 21 held 100%)
 
 
 def groups_of(agent_ids: Sequence[str], per_process: int) -> list[list[str]]:
