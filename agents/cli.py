@@ -1,4 +1,4 @@
-"""The ``lftrack`` command line: ``simulate | run | replay | agent | sweep | compose | collect | certs | status |
+"""The ``lftrack`` command line: ``simulate | run | replay | agent | host | sweep | compose | collect | certs | status |
 scenarios | check``.
 
 Exit codes: 0 done; 1 the run failed or was degraded (an agent died, a write failed during the run: the run
@@ -175,7 +175,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         from lftrack.agents.runtime.launch import run_to_dir
 
         metrics = run_to_dir(scenario, out, speed=args.speed, duration=args.duration, seed=args.seed, run=args.run,
-                             config=_config_file(args), cfg=args.cfg, secure=args.secure)
+                             config=_config_file(args), cfg=args.cfg, secure=args.secure,
+                             agents_per_process=args.agents_per_process)
     print(summary_table(metrics))
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
@@ -223,18 +224,46 @@ def cmd_agent(args: argparse.Namespace) -> int:
     import logging
 
     from lftrack import scenarios
-    from lftrack.agents.runtime.process import AgentOptions, agent_main
+    from lftrack.agents.runtime.process import agent_main
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     scenario = scenarios.load(args.scenario)
     try:
-        zopts = _zenoh_options(args, args.id, _run_id(args, "agent"))
-        opts = AgentOptions(run=_run_id(args, "agent"), agent_id=args.id, out=Path(args.out), t0=args.t0,
-                            speed=args.speed, duration=args.duration, start_timeout=args.start_timeout, seed=args.seed,
-                            linger=args.linger, start_token=_start_token())
-        return asyncio.run(agent_main(scenario, opts, zopts))
+        run = _run_id(args, "agent")
+        zopts = _zenoh_options(args, args.id, run)
+        return asyncio.run(agent_main(scenario, _agent_options(args, args.id, run), zopts))
     except (ValueError, RuntimeError) as exc:  # SecureError is a RuntimeError
         print(f"lftrack agent: {exc}", file=sys.stderr)
+        return 2
+
+
+def _agent_options(args: argparse.Namespace, agent_id: str, run: str) -> Any:
+    """The options of one agent from the flags ``agent`` and ``host`` share."""
+    from lftrack.agents.runtime.process import AgentOptions
+
+    return AgentOptions(run=run, agent_id=agent_id, out=Path(args.out), t0=args.t0, speed=args.speed,
+                        duration=args.duration, start_timeout=args.start_timeout, seed=args.seed,
+                        linger=args.linger, start_token=_start_token())
+
+
+def cmd_host(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from lftrack import scenarios
+    from lftrack.agents.runtime.host import host_main
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    scenario = scenarios.load(args.scenario)
+    ids = [a.strip() for a in args.agents.split(",") if a.strip()]
+    try:
+        if args.secure:
+            raise ValueError("--secure runs one agent per process (each holds only its own key): use lftrack agent")
+        run = _run_id(args, "host")
+        return asyncio.run(host_main(scenario, [_agent_options(args, a, run) for a in ids],
+                                     _zenoh_options(args, None, run)))
+    except (ValueError, RuntimeError) as exc:
+        print(f"lftrack host: {exc}", file=sys.stderr)
         return 2
 
 
@@ -289,7 +318,7 @@ def cmd_compose(args: argparse.Namespace) -> int:
 
     out = Path(args.out) if args.out else None
     text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out,
-                        pythonpath=args.pythonpath, secure=args.secure)
+                        pythonpath=args.pythonpath, secure=args.secure, per_container=args.agents_per_container)
     if out is None:
         sys.stdout.write(text)
     else:
@@ -346,6 +375,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0 if ok and not metrics.get("deaths") else 1
 
 
+def _agents_per_process(text: str) -> int | str:
+    """``auto`` or a count >= 1."""
+    if text == "auto":
+        return text
+    try:
+        return positive_int(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 or 'auto', got {text!r}") from None
+
+
 RUN_ENV = "LFTRACK_RUN"  # the run id of `lftrack agent` and `lftrack collect` when --run is not given
 
 
@@ -390,6 +429,29 @@ def _add_zenoh_flags(p: argparse.ArgumentParser) -> None:
                    "own tools; else zenoh's defaults)")
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", type=cfg_entry,
                    help="zenoh config entry, VALUE in JSON5, e.g. transport/link/tx/lease:5000 (repeatable)")
+
+
+def _add_agent_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of ``agent`` and ``host`` after the agent id(s)."""
+    p.add_argument("--run", type=run_id, help="run id shared by every agent of the run and its coordinator (default: "
+                   "$LFTRACK_RUN, else the run of the --secure certificates; required). Starts are checked "
+                   "against $LFTRACK_START_TOKEN when it is set")
+    _add_zenoh_flags(p)
+    p.add_argument("--out", default="telemetry", type=out_dir, help="folder for the agents' telemetry files "
+                   "(one per agent)")
+    p.add_argument("--t0", type=finite_float,
+                   help="start at this wall time (epoch s) instead of waiting for a coordinator")
+    p.add_argument("--speed", type=positive_float, help="simulated seconds per wall second: with --t0, the run's; "
+                   "else a start with another speed is refused")
+    p.add_argument("--duration", type=positive_float, help="simulated seconds: with --t0, the run's; else a start "
+                   "with another duration is refused")
+    p.add_argument("--start-timeout", type=positive_float, default=120.0, help="seconds to wait for the start message")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the tick jitter")
+    p.add_argument("--linger", type=non_negative_float, default=0.0, metavar="SECONDS",
+                   help="after the end, keep serving the telemetry file to the collector for up to SECONDS "
+                        "(it releases the agent once it has everything; default 0: exit at once)")
+    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS "
+                   "(tls/ endpoints only) and the run's access control")
 
 
 def _zenoh_options(args: argparse.Namespace, ident: str | None = None, run: str | None = None) -> Any:
@@ -469,6 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="zenoh config entry for the launcher and every agent, VALUE in JSON5 (repeatable)")
     p.add_argument("--secure", action="store_true",
                    help="mutual TLS with a fresh CA and per-agent certificates, and access control from the graph")
+    p.add_argument("--agents-per-process", type=_agents_per_process, default=1, metavar="K",
+                   help="real runs: K agents per process on one Zenoh session (`lftrack host`), or 'auto' "
+                        "(one process per core); default 1")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("replay", help="re-execute a run's agents from their records; exit 1 unless it matches",
@@ -485,25 +550,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--id", required=True, type=agent_id, help="agent id: leader, f1, f2, ...")
-    p.add_argument("--run", type=run_id, help="run id shared by every agent of the run and its coordinator (default: "
-                   "$LFTRACK_RUN, else the run of the --secure certificates; required). Starts are checked "
-                   "against $LFTRACK_START_TOKEN when it is set")
-    _add_zenoh_flags(p)
-    p.add_argument("--out", default="telemetry", type=out_dir, help="folder for this agent's telemetry file")
-    p.add_argument("--t0", type=finite_float,
-                   help="start at this wall time (epoch s) instead of waiting for a coordinator")
-    p.add_argument("--speed", type=positive_float, help="simulated seconds per wall second: with --t0, the run's; "
-                   "else a start with another speed is refused")
-    p.add_argument("--duration", type=positive_float, help="simulated seconds: with --t0, the run's; else a start "
-                   "with another duration is refused")
-    p.add_argument("--start-timeout", type=positive_float, default=120.0, help="seconds to wait for the start message")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the tick jitter")
-    p.add_argument("--linger", type=non_negative_float, default=0.0, metavar="SECONDS",
-                   help="after the end, keep serving the telemetry file to the collector for up to SECONDS "
-                        "(it releases the agent once it has everything; default 0: exit at once)")
-    p.add_argument("--secure", metavar="DIR", help="certificate folder of `lftrack certs`: mutual TLS "
-                   "(tls/ endpoints only) and the run's access control")
+    _add_agent_flags(p)
     p.set_defaults(handler=cmd_agent)
+
+    p = sub.add_parser("host", help="run several agents in one process and one Zenoh session",
+                       description="Run the listed agents as `lftrack agent` would run each of them (same keys, "
+                                   "tokens, faults, telemetry files), on one event loop and one Zenoh session.")
+    p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
+    p.add_argument("--agents", required=True, help="comma list of agent ids, e.g. leader,f1,f2")
+    _add_agent_flags(p)
+    p.set_defaults(handler=cmd_host)
 
     p = sub.add_parser("sweep", help="delay x loss grid in virtual time, with heat maps")
     p.add_argument("scenario", help="a scenario file, or the name of a shipped one")
@@ -535,6 +591,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "mounted read-only into every container and put on PYTHONPATH")
     p.add_argument("--secure", action="store_true", help="mutual TLS and access control with the certificates of "
                    "`lftrack certs` in $LFTRACK_CERTS (default ./certs), each container mounting only its own key")
+    p.add_argument("--agents-per-container", type=positive_int, default=1, metavar="K",
+                   help="K agents per container on one Zenoh session (`lftrack host`; services host1, host2, ...); "
+                        "default 1, one container per agent")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")

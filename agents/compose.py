@@ -1,10 +1,12 @@
-"""``lftrack compose``: a docker-compose file for a scenario, one service per agent plus the collector.
+"""``lftrack compose``: a docker-compose file for a scenario, one service per agent (or per K) plus the collector.
 
 Every agent listens on ``tcp/0.0.0.0:7447`` in its own container and dials the neighbours it talks to
 with a larger index (:func:`lftrack.agents.runtime.launch.mesh`, endpoints ``tcp/<service>:7447``); it starts
 once those are healthy (their port is open). The ``collector`` service (``lftrack collect``) dials
 every agent, coordinates the run and writes the run directory into ``${LFTRACK_RUN_DIR}``. The agents'
-telemetry goes through the named volume ``telemetry``.
+telemetry goes through the named volume ``telemetry``. With ``--agents-per-container K`` the services are
+``host1``, ``host2``, ... each running K agents with ``lftrack host`` on one Zenoh session (grouped and connected
+as ``lftrack run --agents-per-process K`` does: :mod:`lftrack.agents.runtime.host`).
 
 A small ``/bin/sh`` supervisor runs each agent: it forwards SIGTERM/SIGINT, and restarts the agent after a
 clean exit (the end of the run, or its coordinator vanished because the agent was cut off) so that it
@@ -27,11 +29,12 @@ import json
 import os
 import re
 import sys
+from functools import partial
 from pathlib import Path
 
 from lftrack import scenarios
-from lftrack.agents.runtime.command import agent_command
-from lftrack.agents.runtime.launch import mesh
+from lftrack.agents.runtime.command import agent_command, host_command
+from lftrack.agents.runtime.host import group_mesh, groups_of
 from lftrack.agents.secure import COORDINATOR
 from lftrack.scenarios import Scenario
 
@@ -124,7 +127,7 @@ def cert_mounts(ident: str) -> list[str]:
 
 def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, speed: float | None = None,
            image: str = DEFAULT_IMAGE, scenario_mount: str | None = None, plugins: str | None = None,
-           secure: bool = False) -> str:
+           secure: bool = False, per_container: int = 1) -> str:
     """The compose file of ``scenario``; agents load it as ``scenario_ref`` (a shipped name, or a path
     inside the containers that ``scenario_mount`` ("host:container:ro") provides). Without ``run``, the run id is
     ``${LFTRACK_RUN:-compose}``. ``plugins``: a host folder mounted read-only on :data:`PLUGINS` and put on every
@@ -132,23 +135,39 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
 
     ``secure``: mutual TLS and the run's access control (``--secure``), ``tls/`` endpoints, each container with
     only its own certificate and key of ``lftrack certs`` (:func:`cert_mounts`); the run id is the one the
-    certificates were made for (their ``run.json``) unless ``run`` fixes it; no router profile."""
+    certificates were made for (their ``run.json``) unless ``run`` fixes it; no router profile.
+
+    ``per_container`` > 1: services ``host1``, ``host2``, ... each run that many agents (``lftrack host``,
+    :func:`~lftrack.agents.runtime.host.groups_of`) on one Zenoh session (not with ``secure``: a container would
+    need the keys of several agents)."""
+    if secure and per_container != 1:
+        raise ValueError("--secure and --agents-per-container do not go together: each container holds only its "
+                         "own agent's key")
     source = scenario_mount.split(":")[0] if scenario_mount else scenario_ref
     generator = " ".join(["lftrack compose", source,
                           *(["--run", run] if run is not None else []), *(["--speed", _fmt(speed)] if speed else []),
                           *(["--image", image] if image != DEFAULT_IMAGE else []),
-                          *(["--pythonpath", plugins] if plugins else []), *(["--secure"] if secure else [])])
+                          *(["--pythonpath", plugins] if plugins else []), *(["--secure"] if secure else []),
+                          *(["--agents-per-container", str(per_container)] if per_container != 1 else [])])
     run = RUN_ENV_DEFAULT if run is None and not secure else run
     scheme = "tls" if secure else "tcp"
     speed = speed or scenario.runtime.speed
-    agents = scenario.agent_ids
-    dials = mesh(scenario, {a: f"{scheme}/{a}:{PORT}" for a in agents})
+    groups = groups_of(scenario.agent_ids, per_container)
+    hosted = per_container > 1
+    service = {g[0]: f"host{k + 1}" if hosted else g[0] for k, g in enumerate(groups)}
+    agents = list(service.values())  # the services that run agents
+    members = {service[g[0]]: g for g in groups}
+    dials = {service[g]: e for g, e in group_mesh(scenario, groups, {g: f"{scheme}/{n}:{PORT}"
+                                                                      for g, n in service.items()}).items()}
+    layout = ("one container per agent" if not hosted
+              else f"{len(groups)} containers of up to {per_container} agents")
+    supervisor = _AGENT_SUPERVISOR.replace("lftrack agent", "lftrack host") if hosted else _AGENT_SUPERVISOR
     deps = {a: [e.split("/")[1].split(":")[0] for e in dials[a]] for a in agents}
     mounts = (["telemetry:/runs"] + ([scenario_mount] if scenario_mount else [])
               + ([f"{plugins}:{PLUGINS}:ro"] if plugins else []))
     pythonpath = [f"    PYTHONPATH: {PLUGINS}"] if plugins else []
     head = [
-        f"# lftrack: scenario {scenario.name} as one container per agent ({', '.join(agents)}) plus the",
+        f"# lftrack: scenario {scenario.name} as {layout} ({', '.join(agents)}) plus the",
         "# collector that coordinates the run and writes the run directory.",
         f"# Generated by `{generator}`; regenerate it instead of editing it.",
         "#",
@@ -185,7 +204,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
         "    - /bin/sh",
         "    - -c",
         "    - |",
-        _block(_AGENT_SUPERVISOR, 6),
+        _block(supervisor, 6),
         "    - lftrack-agent",
         "  environment:",
         *([] if secure else [f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}"]),
@@ -205,8 +224,10 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
     body: list[str] = []
     for a in agents:
         # the supervisor runs `lftrack agent "$@"`: the command is what follows the subcommand
-        cmd = agent_command(scenario_ref, a, run=run, out=TELEMETRY, start_timeout=86400,
-                            listen=[f"{scheme}/0.0.0.0:{PORT}"], connect=dials[a], secure=CERTS if secure else None)[1:]
+        command = (partial(host_command, scenario_ref, members[a]) if hosted
+                   else partial(agent_command, scenario_ref, a))
+        cmd = command(run=run, out=TELEMETRY, start_timeout=86400, listen=[f"{scheme}/0.0.0.0:{PORT}"],
+                      connect=dials[a], secure=CERTS if secure else None)[1:]
         body += [f"  {a}:", "    <<: *agent", "    command: " + _flow(cmd, 13)]
         if secure:  # its own certificate and key besides the common mounts (a list replaces the anchor's)
             body += ["    volumes:", *[f"      - {_q(m)}" for m in [*mounts, *cert_mounts(a)]]]
@@ -280,7 +301,7 @@ def _secure_head(source: str) -> list[str]:
 
 def compose_file(name_or_path: str, *, run: str | None = None, speed: float | None = None,
                  image: str = DEFAULT_IMAGE, out: Path | None = None, pythonpath: str | Path | None = None,
-                 secure: bool = False) -> str:
+                 secure: bool = False, per_container: int = 1) -> str:
     """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder);
     ``pythonpath``: a folder of algorithm plug-ins, bind-mounted the same way and put on ``PYTHONPATH``;
     ``secure``: the secure stack (:func:`render`)."""
@@ -301,7 +322,8 @@ def compose_file(name_or_path: str, *, run: str | None = None, speed: float | No
     shipped = {p.resolve(): name for name, p in scenarios.shipped().items()}
     if path in shipped:
         return render(scenario, scenario_ref=shipped[path], run=run, speed=speed, image=image, plugins=plugins,
-                      secure=secure)
+                      secure=secure, per_container=per_container)
     inside = f"/scenario/{path.name}"
     return render(scenario, scenario_ref=inside, run=run, speed=speed, image=image,
-                  scenario_mount=f"{relative(path)}:{inside}:ro", plugins=plugins, secure=secure)
+                  scenario_mount=f"{relative(path)}:{inside}:ro", plugins=plugins, secure=secure,
+                  per_container=per_container)

@@ -1,9 +1,9 @@
 """Eclipse Zenoh transport; the only module of lftrack that imports ``zenoh``.
 
-zenoh-python 1.10 has no asyncio API: callbacks run on zenoh-owned threads, so each one here
-only copies the bytes out of the sample and hands them to the owner's loop (a bounded per-subscription queue,
-one ``loop.call_soon_threadsafe`` per burst, drained in slices: a flood of samples cannot starve the loop's
-timers); handlers run on the loop thread. A sample larger than
+zenoh-python 1.10 has no asyncio API: callbacks run on zenoh-owned threads (directly, ``indirect=False``: no
+Python thread per subscriber), so each one here only copies the bytes out of the sample and hands them to the
+owner's loop (a bounded per-subscription queue, one ``loop.call_soon_threadsafe`` per burst, drained in slices: a
+flood of samples cannot starve the loop's timers); handlers run on the loop thread. A sample larger than
 ``ZenohOptions.max_payload`` is not copied at all: the handler gets an
 :class:`~lftrack.transport.base.OversizePayload` (its size, no bytes), which every size check rejects.
 
@@ -163,8 +163,8 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 class _Resources:
     """Everything a transport declared, released once (by close, GC or the exit hook)."""
 
-    def __init__(self, session: zenoh.Session) -> None:
-        self.session = session
+    def __init__(self, session: zenoh.Session, *, owns_session: bool = True) -> None:
+        self.session, self.owns_session = session, owns_session
         self.publishers: dict[str, zenoh.Publisher] = {}
         self.reliable: dict[str, zenoh.Publisher] = {}
         self.bulk: dict[str, zenoh.Publisher] = {}
@@ -181,6 +181,8 @@ class _Resources:
                 _log.debug("undeclare failed during close: %s", exc)
         for container in (self.subscribers, self.tokens, self.publishers, self.reliable, self.bulk):
             container.clear()
+        if not self.owns_session:
+            return
         try:
             self.session.close()
         except zenoh.ZError as exc:
@@ -244,16 +246,58 @@ def _close_all_at_exit() -> None:
 threading._register_atexit(_close_all_at_exit)  # type: ignore[attr-defined]
 
 
+class _Handoff:
+    """Samples from zenoh threads to the loop: queued, and the loop woken once per batch, not once per sample.
+
+    ``put`` (any thread) appends and schedules :meth:`drain` only if none is pending; ``drain`` (the loop's
+    thread) first clears the flag, then runs what is queued, in arrival order: a sample queued while it runs
+    either is among those it runs or schedules the next drain. One per session, shared by its transports.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop, self._queue = loop, deque()
+        self._pending = False
+
+    def put(self, deliver: Any, *args: Any) -> None:
+        self._queue.append((deliver, args))
+        if not self._pending:
+            self._pending = True
+            with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
+                self._loop.call_soon_threadsafe(self.drain)
+
+    def drain(self) -> None:
+        self._pending = False
+        queue = self._queue
+        for _ in range(len(queue)):  # what came meanwhile waits for the drain it scheduled
+            deliver, args = queue.popleft()
+            try:
+                deliver(*args)
+            except Exception as exc:  # as the loop does for a failing callback: report, go on with the rest
+                self._loop.call_exception_handler({"message": "zenoh handler failed", "exception": exc})
+
+
+def _direct(callback: Any) -> zenoh.handlers.Callback[Any]:
+    """``callback`` run on the zenoh thread that received the sample (``indirect=False``).
+
+    zenoh-python's default (``indirect=True``) starts one Python thread per subscriber and hands each sample to
+    it: for a host of many agents, hundreds of threads contending for the GIL, a thread switch per message. Our
+    callbacks only copy the bytes and hop to the loop, which is what a zenoh thread may do.
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 class ZenohTransport:
     """A :class:`lftrack.transport.base.Transport` over one zenoh session, delivering on ``loop``."""
 
     def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *,
-                 max_payload: int = DEFAULT_MAX_PAYLOAD) -> None:
-        """Wrap an open session (use :meth:`open`); the transport owns and closes it."""
+                 max_payload: int = DEFAULT_MAX_PAYLOAD, owns_session: bool = True,
+                 handoff: _Handoff | None = None) -> None:
+        """Wrap an open session (use :meth:`open`); the transport owns and closes it (not a :meth:`share`)."""
         if isinstance(max_payload, bool) or not isinstance(max_payload, int) or max_payload < 0:
             raise ValueError(f"max_payload must be an int >= 0, got {max_payload!r}")
         self._loop, self._max_payload = loop, max_payload
-        self._res = _Resources(session)
+        self._handoff = handoff or _Handoff(loop)  # liveliness changes, one wake-up per batch
+        self._res = _Resources(session, owns_session=owns_session)
         self._finalizer = weakref.finalize(self, self._res.release)
         self._closed = False
         self._published = self._delivered = self._bytes_out = self._bytes_in = 0
@@ -269,6 +313,17 @@ class ZenohTransport:
         except zenoh.ZError as exc:
             raise BrokenTransportError(f"cannot open zenoh session ({options}): {exc}") from None
         return cls(session, loop, max_payload=options.max_payload)
+
+    def share(self) -> ZenohTransport:
+        """Another transport over this one's session, with its own publishers, subscriptions, tokens and counters.
+
+        Its :meth:`close` undeclares only what it declared (its tokens disappear, its handlers stop), as if a
+        process had left; the session stays open until this transport closes. An agent host gives each of its
+        agents one, so that an agent ending early looks to the others like a process ending.
+        """
+        self._check_open("share")
+        return ZenohTransport(self._res.session, self._loop, max_payload=self._max_payload, owns_session=False,
+                              handoff=self._handoff)
 
     @property
     def closed(self) -> bool:
@@ -321,7 +376,7 @@ class ZenohTransport:
                 with suppress(zenoh.ZError):
                     query.reply(key, reply)
 
-        self._declare(lambda: self._res.session.declare_queryable(key, on_query), key)
+        self._declare(lambda: self._res.session.declare_queryable(key, _direct(on_query)), key)
 
     async def fetch(self, key_expr: str, parameters: str = "", timeout: float = 5.0) -> list[bytes]:
         """Query ``key_expr`` with ``parameters``; the payloads of the successful replies (at most
@@ -358,7 +413,7 @@ class ZenohTransport:
                 size = len(payload)  # before copying: an oversize payload is never copied
                 push(str(sample.key_expr), payload.to_bytes() if size <= limit else OversizePayload(size))
 
-        self._declare(lambda: self._res.session.declare_subscriber(key_expr, on_sample), key_expr)
+        self._declare(lambda: self._res.session.declare_subscriber(key_expr, _direct(on_sample)), key_expr)
 
     def declare_token(self, key: str) -> None:
         """Hold a liveliness token on ``key`` until :meth:`close`."""
@@ -374,14 +429,13 @@ class ZenohTransport:
         """Report tokens matching ``key_expr``: the existing ones (history), then every change."""
         self._check_open("watch tokens")
         validate_key_expr(key_expr)
-        loop, deliver, put = self._loop, self._deliver_token, zenoh.SampleKind.PUT
+        hand, deliver, put = self._handoff.put, self._deliver_token, zenoh.SampleKind.PUT
 
         def on_token(sample: zenoh.Sample) -> None:  # zenoh thread: hop, nothing else
-            with suppress(RuntimeError):  # the loop is closed
-                loop.call_soon_threadsafe(deliver, handler, str(sample.key_expr), sample.kind == put)
+            hand(deliver, handler, str(sample.key_expr), sample.kind == put)
 
         liveliness = self._res.session.liveliness()
-        self._declare(lambda: liveliness.declare_subscriber(key_expr, on_token, history=True), key_expr)
+        self._declare(lambda: liveliness.declare_subscriber(key_expr, _direct(on_token), history=True), key_expr)
 
     def _declare(self, declare: Any, key_expr: str) -> None:
         try:

@@ -29,9 +29,10 @@ from pathlib import Path
 from typing import Any
 
 from lftrack.agents.rundir import RunDir, scenario_record
-from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
+from lftrack.agents.runtime.command import agent_command, agent_scenario_file, host_command, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.deaths import mark_deaths, summary
+from lftrack.agents.runtime.host import group_mesh, host_groups, link_group_logs, per_agent
 from lftrack.agents.runtime.process import LAUNCHER_PID_ENV, START_TOKEN_ENV
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.telemetry import read_records
@@ -55,14 +56,18 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
     return {a: sorted(endpoints[b] for b in peers if order[b] > order[a]) for a, peers in links.items()}
 
 
-async def _spawn(source: Path, agent: str, *, run: str, listen: str, connect: list[str], out: Path,
+async def _spawn(source: Path, agent: str | list[str], *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float, seed: int = 0, start_token: bytes | None = None,
                  config: str | None = None, cfg: Sequence[str] = (),
                  secure: Path | None = None) -> asyncio.subprocess.Process:
-    log = open(out / "logs" / f"{agent}.log", "wb")  # noqa: SIM115 (handed to the child)
-    args = python_command(agent_command(str(source), agent, run=run, out=out / "agents", listen=[listen],
-                                        connect=connect, speed=speed, duration=duration, config=config, cfg=cfg,
-                                        secure=secure, extra=["--seed", str(seed)] if seed else ()))
+    """One process: ``lftrack agent`` for an agent, ``lftrack host`` for a list of several (logs/<first>.log)."""
+    if isinstance(agent, list) and len(agent) == 1:
+        agent = agent[0]
+    log = open(out / "logs" / f"{agent if isinstance(agent, str) else agent[0]}.log", "wb")  # noqa: SIM115
+    command: Any = agent_command if isinstance(agent, str) else host_command
+    args = python_command(command(str(source), agent, run=run, out=out / "agents", listen=[listen],
+                                  connect=connect, speed=speed, duration=duration, config=config, cfg=cfg,
+                                  secure=secure, extra=["--seed", str(seed)] if seed else ()))
     env = {k: v for k, v in os.environ.items() if k != START_TOKEN_ENV}
     env[LAUNCHER_PID_ENV] = str(os.getpid())  # the agent stops when this process dies (exit_with_launcher)
     if start_token is not None:
@@ -106,8 +111,10 @@ def new_start_token() -> bytes:
 
 async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, duration: float, seed: int = 0,
                  presence_timeout: float = 60.0, config: str | None = None, cfg: Sequence[str] = (),
-                 secure: bool = False) -> dict[str, Any]:
-    """Run ``scenario`` as real processes; returns what the launcher saw (exit codes, presence events).
+                 secure: bool = False, groups: list[list[str]] | None = None) -> dict[str, Any]:
+    """Run ``scenario`` as real processes, one per agent or one per group of ``groups`` (named by its first
+    agent, see :mod:`~lftrack.agents.runtime.host`); returns what the launcher saw (exit codes per agent,
+    presence events).
 
     ``secure``: a fresh CA and certificates in ``out/secure`` (:mod:`lftrack.agents.secure`), TLS endpoints, mutual
     TLS and the run's access control on every session, the launcher's as the coordinator."""
@@ -115,23 +122,28 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
 
     (out / "logs").mkdir(parents=True, exist_ok=True)
     source = agent_scenario_file(scenario, out / "agents")  # the scenario as it is, also if built in Python
-    endpoints = {a: free_tcp_endpoint() for a in scenario.agent_ids}
+    groups = groups or [[a] for a in scenario.agent_ids]
+    endpoints = {g[0]: free_tcp_endpoint() for g in groups}
     certs: Path | None = None
     launcher_cfg = ["listen/endpoints:[]", *cfg]  # the launcher only dials
     if secure:
         from lftrack.agents.secure import COORDINATOR, secure_cfg, tls_endpoint, write_certs
 
+        if any(len(g) > 1 for g in groups):
+            raise ValueError("--secure runs one process per agent (each holds only its own key): "
+                             "no --agents-per-process with it")
         certs = write_certs(scenario, out / "secure", run=run)
         endpoints = {a: tls_endpoint(e) for a, e in endpoints.items()}
         launcher_cfg += secure_cfg(certs, COORDINATOR, run=run)
-    dials = mesh(scenario, endpoints)
+    dials = group_mesh(scenario, groups, endpoints)
     token = new_start_token()
     procs: dict[str, asyncio.subprocess.Process] = {}
     try:
-        for agent in scenario.agent_ids:
-            procs[agent] = await _spawn(source, agent, run=run, listen=endpoints[agent], connect=dials[agent],
-                                        out=out, speed=speed, duration=duration, seed=seed, start_token=token,
-                                        config=config, cfg=cfg, secure=certs)
+        for group in groups:
+            procs[group[0]] = await _spawn(source, group, run=run, listen=endpoints[group[0]],
+                                           connect=dials[group[0]], out=out, speed=speed, duration=duration,
+                                           seed=seed, start_token=token, config=config, cfg=cfg, secure=certs)
+            link_group_logs(out / "logs", group)
         loop = asyncio.get_running_loop()
         options = ZenohOptions(connect=list(endpoints.values()), config_file=config, cfg=launcher_cfg)
         transport = ZenohTransport.open(options, loop)
@@ -142,8 +154,9 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
             await coordinator.wait_present(presence_timeout, procs)
             presence_s = time.monotonic() - started
             await coordinator.start_and_follow()
-            hung: set[str] = set()
-            codes = await _stop_all(procs, grace=10.0, signalled=hung)  # agents end by themselves; we stay up
+            hung: set[str] = set()  # processes stopped by a signal after the end (they had flushed)
+            codes = per_agent(await _stop_all(procs, grace=10.0, signalled=hung), groups)  # they end by themselves
+            hung = {a for g in groups if g[0] in hung for a in g}
         finally:
             transport.close()
         return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
@@ -156,19 +169,22 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
 
 def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, duration: float | None = None,
                run: str | None = None, seed: int = 0, config: str | None = None, cfg: Sequence[str] = (),
-               secure: bool = False) -> dict[str, Any]:
+               secure: bool = False, agents_per_process: int | str = 1,
+               groups: list[list[str]] | None = None) -> dict[str, Any]:
     """``lftrack run``: launch, then write the run directory. Returns the metrics.
 
     ``seed`` seeds the agents' tick jitter and link faults (the scenario's ``[network]``), as in virtual runs;
     ``run`` is the run id (default a fresh one); ``config`` and ``cfg`` are zenoh settings for every session;
-    ``secure`` runs it with mutual TLS and access control (:func:`launch`)."""
+    ``secure`` runs it with mutual TLS and access control (:func:`launch`). ``agents_per_process`` (an integer or
+    ``"auto"``) or explicit ``groups`` put several agents in one process (:mod:`~lftrack.agents.runtime.host`)."""
+    groups = groups or host_groups(scenario.agent_ids, agents_per_process)
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = keys.validate_run_id(run) if run is not None else keys.new_run_id()
     with RunDir(out, "run", fresh=True) as rundir:
         rundir.write_json("scenario.json", scenario_record(scenario))
         seen = asyncio.run(interruptible(launch(scenario, out, run=run, speed=speed, duration=duration, seed=seed,
-                                                config=config, cfg=cfg, secure=secure)))
+                                                config=config, cfg=cfg, secure=secure, groups=groups)))
         records = {a: read_records(out / "agents" / f"{a}.telemetry") for a in scenario.agent_ids
                    if (out / "agents" / f"{a}.telemetry").exists()}
         deaths = mark_deaths(records, seen["exit_codes"], events=seen["events"], duration=duration,
@@ -178,7 +194,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
             raise RuntimeError(f"no telemetry from {sorted(set(scenario.agent_ids) - set(ticked))}"
                                + (f" ({summary(deaths)})" if deaths else "") + f"; see {out / 'logs'}"
                                + "".join("\n" + _log_tail(out / "logs" / f"{d['agent']}.log") for d in deaths))
-        extra = {"launcher": {**seen, "speed": speed, "run": run}, "deaths": deaths}
+        extra = {"launcher": {**seen, "speed": speed, "run": run, "processes": len(groups)}, "deaths": deaths}
         try:
             metrics = write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
                                             extra=extra)

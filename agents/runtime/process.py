@@ -52,7 +52,7 @@ from lftrack.transport.keys import control_key, coordinator_key
 from lftrack.transport.wire import StartMessage, decode_start
 
 __all__ = ["LAUNCHER_PID_ENV", "START_TOKEN_ENV", "AgentOptions", "StartListener", "StartPolicy", "StartTimeout",
-           "agent_main", "exit_with_launcher"]
+           "agent_main", "check_agent_ids", "exit_with_launcher", "serve_agent"]
 
 _log = logging.getLogger("lftrack.agent")
 
@@ -230,29 +230,48 @@ async def _linger(transport: Any, opts: AgentOptions, stop: asyncio.Event) -> No
         task.cancel()
 
 
+def check_agent_ids(scenario: Scenario, agent_ids: list[str]) -> None:
+    """``ValueError`` naming the ids that are not agents of ``scenario``."""
+    unknown = [x for x in agent_ids if x not in scenario.agent_ids]
+    if unknown:
+        raise ValueError(f"agent id(s) {unknown} not in scenario {scenario.name}: {scenario.agent_ids}")
+
+
 async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any) -> int:
-    """Run one agent to the end; returns a process exit code."""
+    """Run one agent to the end in its own Zenoh session; returns a process exit code."""
     from lftrack.transport.zenoh_link import ZenohTransport
 
-    if opts.agent_id not in scenario.agent_ids:
-        raise ValueError(f"agent id {opts.agent_id!r} is not in scenario {scenario.name}: {scenario.agent_ids}")
+    check_agent_ids(scenario, [opts.agent_id])
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     why: list[str] = []  # what stopped the agent early, for its "stopped early" event
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, lambda sig=sig: (why.append(_signal_reason(sig)), stop.set()))
+    if exit_with_launcher() is False:
+        _log.error("%s: the launcher (pid %s) is gone; not starting", opts.agent_id, os.environ[LAUNCHER_PID_ENV])
+        return EXIT_STOPPED_EARLY
+    transport = ZenohTransport.open(zenoh_options, loop)
+    try:
+        return await serve_agent(scenario, opts, transport, stop, why=why)
+    finally:
+        transport.close()
+
+
+async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, stop: asyncio.Event, *,
+                      why: list[str] | None = None) -> int:
+    """One agent over an open ``transport`` (its own session, or its share of a host's): announce itself, wait
+    for the start, run to the end, ``stop`` or divergence. Returns its exit code; the caller closes ``transport``.
+    ``why`` collects what stopped it early (shared with whoever sets ``stop``)."""
+    loop = asyncio.get_running_loop()
+    why = [] if why is None else why
 
     def stop_for(reason: str) -> None:
         why.append(reason)
         stop.set()
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, lambda sig=sig: stop_for(_signal_reason(sig)))
-    if exit_with_launcher() is False:
-        _log.error("%s: the launcher (pid %s) is gone; not starting", opts.agent_id, os.environ[LAUNCHER_PID_ENV])
-        return EXIT_STOPPED_EARLY
     started: asyncio.Future[StartMessage] = loop.create_future()
     policy = StartPolicy(opts.run, opts.start_token, opts.speed, opts.duration)
     on_start = StartListener(opts.agent_id, started, policy=policy)
-    transport = ZenohTransport.open(zenoh_options, loop)
     try:
         coordinator_seen = False
 
@@ -295,7 +314,7 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
                         speed=start["speed"], jitter=rt.jitter, offset=faults.clock_offset(opts.agent_id),
                         seed=opts.seed * 1000 + index)
         data_run = keys.data_run_id(opts.run, start["t0"])  # this start's estimate streams: no earlier run's
-        core = cores_for(scenario, data_run)[opts.agent_id]
+        core = cores_for(scenario, data_run, only={opts.agent_id})[opts.agent_id]
         path = opts.out / f"{opts.agent_id}.telemetry"
         chunks = ChunkPublisher(partial(transport.bulk_publish, keys.telemetry_key(opts.run, opts.agent_id)))
         transport.serve(keys.files_key(opts.run, opts.agent_id), file_server(path))
@@ -344,4 +363,3 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
         if on_start.rejected:
             _log.warning("%s: ignored %d invalid start message(s) in all, by reason: %s", opts.agent_id,
                          on_start.rejected.total(), dict(on_start.rejected))
-        transport.close()
