@@ -18,9 +18,10 @@ from typing import Any
 import numpy as np
 
 from lftrack.agents.analysis import health as health_mod
+from lftrack.agents.analysis import mcap_record, timeseries_io
 from lftrack.agents.analysis import metrics as metrics_mod
 from lftrack.agents.analysis import report as report_mod
-from lftrack.agents.analysis import timeseries_io
+from lftrack.agents.analysis.faults import read_fault_files
 
 __all__ = ["RunDir", "RunDirInUse", "default_out_dir", "require_fresh_telemetry", "scenario_record"]
 
@@ -90,7 +91,7 @@ class RunDir:
                       extra_metrics: Mapping[str, Any] | None = None,
                       extra_sections: dict[str, str] | None = None, figures: bool = True,
                       baseline: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
-        """Time series (npz + csv), metrics.json, figures, report.md. Returns the metrics.
+        """Time series (npz + csv + run.mcap), metrics.json, figures, report.md. Returns the metrics.
 
         ``metrics`` are the run's metrics when already computed (a distributed run's ``analyse_run``);
         by default they are computed here (``compute_metrics``, and ``deviation_from_ideal`` with ``ideal``).
@@ -99,6 +100,7 @@ class RunDir:
         """
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
+        mcap_record.write_mcap(self.path / "run.mcap", ts, meta, read_fault_files(self.path)[1])
         if metrics is None:
             metrics = metrics_mod.compute_metrics(ts, meta)
             if ideal is not None:
