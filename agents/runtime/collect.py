@@ -34,6 +34,7 @@ from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coordinator
 from lftrack.agents.runtime.launch import interruptible
 from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.agents.runtime.summary import LiveSummary
 from lftrack.scenarios import Scenario
 from lftrack.transport.keys import control_key
 from lftrack.transport.wire import StartMessage, encode_start
@@ -212,6 +213,9 @@ async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: A
     transport = ZenohTransport.open(zenoh_options, asyncio.get_running_loop())
     try:
         coordinator = RejoiningCoordinator(transport, opts.run, scenario.agent_ids, speed=speed, duration=duration)
+        coordinator.display = LiveSummary(opts.telemetry, scenario.agent_ids, duration, f"collect {opts.run}",
+                                          rates={a: scenario.runtime.rate_of(a) for a in scenario.agent_ids},
+                                          speed=speed, from_end=True)  # earlier runs' segments are not this run
         started = time.monotonic()
         await coordinator.wait_present(opts.presence_timeout)
         presence_s = time.monotonic() - started

@@ -34,6 +34,7 @@ class Coordinator:
         self.present: set[str] = set()
         self.events: list[dict[str, Any]] = []
         self.t0: float | None = None
+        self.display: Any = None  # what shows the run's progress (a LiveSummary); default a Progress bar
         self._changed = asyncio.Event()
         transport.declare_token(coordinator_key(run))
         transport.watch_tokens(keys.alive_pattern(run), self._on_token)
@@ -69,7 +70,7 @@ class Coordinator:
         self.t0 = time.time() + START_LEAD_S
         payload = encode_start(StartMessage(self.t0, self.duration, self.speed))
         end = self.t0 + self.duration / self.speed
-        with Progress(self.duration, f"run {self.run}") as bar:
+        with self.display or Progress(self.duration, f"run {self.run}") as bar:
             for _ in range(START_REPEATS):
                 self.transport.reliable_publish(control_key(self.run), payload)
                 await asyncio.sleep(START_LEAD_S / (START_REPEATS + 1))

@@ -18,6 +18,7 @@ from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_reco
 from lftrack.agents.runtime.command import agent_command, agent_scenario_file, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.agents.runtime.summary import LiveSummary
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.scenarios import Scenario
 
@@ -90,6 +91,9 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
         transport = ZenohTransport.open(ZenohOptions(connect=list(endpoints.values())), loop)
         try:
             coordinator = Coordinator(transport, run, scenario.agent_ids, speed=speed, duration=duration)
+            coordinator.display = LiveSummary(out / "agents", scenario.agent_ids, duration, f"run {run}",
+                                              rates={a: scenario.runtime.rate_of(a) for a in scenario.agent_ids},
+                                              speed=speed)
             started = time.monotonic()
             await coordinator.wait_present(presence_timeout, procs)
             presence_s = time.monotonic() - started

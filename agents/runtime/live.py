@@ -1,0 +1,166 @@
+"""Follow a run while it goes: read the agents' telemetry files as they grow, keep each agent's latest state.
+
+:class:`TelemetryTail` reads only the bytes added since the last poll (at most ``max_bytes`` per poll) and
+yields the complete records; a record cut by the writer's buffer waits for its end, a file truncated by a
+restarted agent (which drops its crashed run's partial tail) is followed from its new end, bytes that are
+not msgpack stop the tail and are counted. :class:`LiveRun` folds the records into per-agent figures: ticks,
+ticks on time, the message age per sender, the last tracking error, the last event. The live terminal
+summary (:mod:`~lftrack.agents.runtime.summary`) and the live view (:mod:`lftrack.agents.view`) read it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+__all__ = ["LiveAgent", "LiveRun", "TelemetryTail"]
+
+MAX_RECORD_BYTES = 4 << 20  # a telemetry record larger than this is not one an agent wrote
+
+
+class TelemetryTail:
+    """The new complete records of one append-only telemetry file, poll by poll."""
+
+    def __init__(self, path: Path, *, max_bytes: int = 1 << 20, from_end: bool = False) -> None:
+        """``from_end``: start at the file's present end (only what is appended from now on)."""
+        self.path, self.max_bytes = Path(path), max_bytes
+        self.offset = 0  # bytes of the file read so far
+        if from_end and self.path.exists():
+            self.offset = self.path.stat().st_size
+        self.refused = 0  # polls that found bytes that are not telemetry (the tail then stops)
+        self._unpacker = self._new_unpacker()
+
+    @staticmethod
+    def _new_unpacker() -> msgpack.Unpacker:
+        return msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=MAX_RECORD_BYTES + (1 << 20))
+
+    def poll(self) -> list[dict[str, Any]]:
+        """The records completed since the last poll (``[]`` if the file is missing or has not grown)."""
+        if self.refused:
+            return []
+        try:
+            size = self.path.stat().st_size
+            if size < self.offset:  # truncated (a restarted agent dropped a partial record): drop what we buffered
+                self.offset, self._unpacker = size, self._new_unpacker()
+                return []
+            if size == self.offset:
+                return []
+            with open(self.path, "rb") as fh:
+                fh.seek(self.offset)
+                data = fh.read(min(size - self.offset, self.max_bytes))
+        except OSError:
+            return []
+        self.offset += len(data)
+        out: list[dict[str, Any]] = []
+        try:
+            self._unpacker.feed(data)
+            out += [rec for rec in self._unpacker if isinstance(rec, dict)]
+        except (msgpack.BufferFull, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
+                TypeError):
+            self.refused += 1
+        return out
+
+
+def _norm(v: Any) -> float | None:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    n = float(np.linalg.norm(a)) if a.size else math.nan
+    return n if math.isfinite(n) else None
+
+
+@dataclass
+class LiveAgent:
+    """What one agent's records said so far."""
+
+    period_wall: float | None = None  # its nominal tick period in wall seconds (None: not known yet)
+    ticks: int = 0
+    on_time: int = 0  # ticks that started within half a period of their slot
+    t: float | None = None  # simulated time of its last tick
+    values: dict[str, list[float]] = field(default_factory=dict)  # its last tick's values
+    ages: dict[str, float] = field(default_factory=dict)  # sender -> age of the value its last tick used, s
+    error: float | None = None  # |x_i - x0| at its last tick (followers, once the leader's x0 is known)
+    event: str = ""  # its last event ("fault lost", "diverged" ...), for the summary
+    events: int = 0
+    stopped: bool = False  # its stats record arrived (it ended)
+
+    @property
+    def on_time_fraction(self) -> float | None:
+        return self.on_time / self.ticks if self.ticks and self.period_wall else None
+
+    @property
+    def max_age(self) -> float | None:
+        return max(self.ages.values()) if self.ages else None
+
+
+class LiveRun:
+    """Per-agent :class:`LiveAgent` from their records; ``rates`` (Hz) and ``speed`` give the tick periods."""
+
+    def __init__(self, agents: Iterable[str], *, rates: Mapping[str, float] | None = None,
+                 speed: float | None = None) -> None:
+        self.agents: dict[str, LiveAgent] = {a: LiveAgent() for a in agents}
+        self.rates, self.speed = dict(rates or {}), speed
+        self.leader: deque[tuple[float, list[float]]] = deque(maxlen=4096)  # (t, x0) of the leader's last ticks
+        self.events: list[dict[str, Any]] = []  # every event record, with its agent
+        self._set_periods()
+
+    def _set_periods(self) -> None:
+        if self.speed:
+            for a, live in self.agents.items():
+                if a in self.rates and self.rates[a] > 0:
+                    live.period_wall = 1.0 / self.rates[a] / self.speed
+
+    def leader_x0(self, t: float) -> np.ndarray | None:
+        """The leader's x0 at ``t``, interpolated from its recent ticks (None before any or out of range)."""
+        if not self.leader or t < self.leader[0][0] - 1e-9:
+            return None
+        ts = np.fromiter((s for s, _ in self.leader), float, len(self.leader))
+        xs = np.array([x for _, x in self.leader], dtype=float)
+        if t > ts[-1] + 1e-9:
+            return xs[-1] if t - ts[-1] < 0.1 else None
+        return np.array([np.interp(t, ts, xs[:, k]) for k in range(xs.shape[1])])
+
+    def update(self, agent: str, records: Iterable[Mapping[str, Any]]) -> None:
+        live = self.agents.setdefault(agent, LiveAgent())
+        for rec in records:
+            kind, t = rec.get("k"), rec.get("t")
+            if kind == "tick" and isinstance(t, int | float):
+                self._tick(agent, live, float(t), rec)
+            elif kind == "event":
+                if rec.get("what") == "start" and isinstance(rec.get("speed"), int | float) and not self.speed:
+                    self.speed = float(rec["speed"])
+                    self._set_periods()
+                live.events += 1
+                live.event = " ".join(str(rec.get(f, "")) for f in ("what", "kind", "link") if rec.get(f))[:60]
+                self.events.append({**rec, "agent": agent})
+            elif kind == "stats":
+                live.stopped = True
+
+    def _tick(self, agent: str, live: LiveAgent, t: float, rec: Mapping[str, Any]) -> None:
+        live.ticks += 1
+        late = rec.get("late", 0.0)
+        if live.period_wall and isinstance(late, int | float) and late <= 0.5 * live.period_wall:
+            live.on_time += 1
+        live.t = t
+        values = rec.get("v")
+        live.values = dict(values) if isinstance(values, Mapping) else {}
+        ages = rec.get("age")
+        live.ages = {str(k): float(v) for k, v in ages.items() if isinstance(v, int | float)} \
+            if isinstance(ages, Mapping) else {}
+        if agent == "leader" and "x0" in live.values:
+            x0 = np.asarray(live.values["x0"], dtype=float).ravel()
+            if not self.leader or t >= self.leader[-1][0]:
+                self.leader.append((t, x0.tolist()))
+        elif "x" in live.values:
+            x0 = self.leader_x0(t)
+            if x0 is not None:
+                x = np.asarray(live.values["x"], dtype=float).ravel()
+                live.error = _norm(x - x0) if x.shape == x0.shape else None
