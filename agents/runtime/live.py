@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -87,7 +87,8 @@ class LiveAgent:
     t: float | None = None  # simulated time of its last tick
     values: dict[str, list[float]] = field(default_factory=dict)  # its last tick's values
     ages: dict[str, float] = field(default_factory=dict)  # sender -> age of the value its last tick used, s
-    error: float | None = None  # |x_i - x0| at its last tick (followers, once the leader's x0 is known)
+    error: float | None = None  # |x_i - x0| at its latest tick the leader's telemetry covers (followers)
+    error_t: float | None = None  # the simulated time of that tick
     event: str = ""  # its last event ("fault lost", "diverged" ...), for the summary
     events: int = 0
     stopped: bool = False  # its stats record arrived (it ended)
@@ -110,6 +111,8 @@ class LiveRun:
         self.rates, self.speed = dict(rates or {}), speed
         self.leader: deque[tuple[float, list[float]]] = deque(maxlen=4096)  # (t, x0) of the leader's last ticks
         self.events: list[dict[str, Any]] = []  # every event record, with its agent
+        self.refused = 0  # tick records whose values could not be read (wrong types or shapes)
+        self._recent: dict[str, deque[tuple[float, Any]]] = {}  # follower -> (t, x) of its last ticks
         self._set_periods()
 
     def _set_periods(self) -> None:
@@ -119,21 +122,35 @@ class LiveRun:
                     live.period_wall = 1.0 / self.rates[a] / self.speed
 
     def leader_x0(self, t: float) -> np.ndarray | None:
-        """The leader's x0 at ``t``, interpolated from its recent ticks (None before any or out of range)."""
+        """The leader's x0 at ``t``, interpolated between its recent ticks (None before any or out of range)."""
         if not self.leader or t < self.leader[0][0] - 1e-9:
             return None
-        ts = np.fromiter((s for s, _ in self.leader), float, len(self.leader))
-        xs = np.array([x for _, x in self.leader], dtype=float)
-        if t > ts[-1] + 1e-9:
-            return xs[-1] if t - ts[-1] < 0.1 else None
-        return np.array([np.interp(t, ts, xs[:, k]) for k in range(xs.shape[1])])
+        k = len(self.leader) - 1
+        while k > 0 and self.leader[k - 1][0] > t:  # a follower's tick is near the leader's latest: scan back
+            k -= 1
+        t1, x1 = self.leader[k]
+        if t >= t1:
+            return np.asarray(x1) if t - t1 < 0.1 else None
+        t0, x0 = self.leader[k - 1] if k else self.leader[k]
+        w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+        return (1 - w) * np.asarray(x0) + w * np.asarray(x1)
 
     def update(self, agent: str, records: Iterable[Mapping[str, Any]]) -> None:
+        """Fold ``agent``'s new records in: every tick is counted, the last one's values are kept."""
         live = self.agents.setdefault(agent, LiveAgent())
+        last: Mapping[str, Any] | None = None
         for rec in records:
             kind, t = rec.get("k"), rec.get("t")
             if kind == "tick" and isinstance(t, int | float):
-                self._tick(agent, live, float(t), rec)
+                live.ticks += 1
+                late = rec.get("late", 0.0)
+                if live.period_wall and isinstance(late, int | float) and late <= 0.5 * live.period_wall:
+                    live.on_time += 1
+                if agent == "leader":
+                    self._guarded(self._leader_tick, float(t), rec)
+                elif isinstance(rec.get("v"), Mapping) and "x" in rec["v"]:
+                    self._recent.setdefault(agent, deque(maxlen=1024)).append((float(t), rec["v"]["x"]))
+                last = rec
             elif kind == "event":
                 if rec.get("what") == "start" and isinstance(rec.get("speed"), int | float) and not self.speed:
                     self.speed = float(rec["speed"])
@@ -143,24 +160,42 @@ class LiveRun:
                 self.events.append({**rec, "agent": agent})
             elif kind == "stats":
                 live.stopped = True
+        if last is not None:
+            self._guarded(self._last_tick, agent, live, float(last["t"]), last)
+        if agent != "leader":
+            self._guarded(self._error, agent, live)
 
-    def _tick(self, agent: str, live: LiveAgent, t: float, rec: Mapping[str, Any]) -> None:
-        live.ticks += 1
-        late = rec.get("late", 0.0)
-        if live.period_wall and isinstance(late, int | float) and late <= 0.5 * live.period_wall:
-            live.on_time += 1
+    def _guarded(self, step: Callable[..., None], *args: Any) -> None:
+        try:
+            step(*args)
+        except (TypeError, ValueError, AttributeError):  # a record with values of the wrong shape or type
+            self.refused += 1
+
+    def _leader_tick(self, t: float, rec: Mapping[str, Any]) -> None:
+        values = rec.get("v")
+        if isinstance(values, Mapping) and "x0" in values and (not self.leader or t >= self.leader[-1][0]):
+            x0 = np.asarray(values["x0"], dtype=float).ravel()
+            self.leader.append((t, x0.tolist()))
+
+    def _last_tick(self, agent: str, live: LiveAgent, t: float, rec: Mapping[str, Any]) -> None:
         live.t = t
         values = rec.get("v")
         live.values = dict(values) if isinstance(values, Mapping) else {}
         ages = rec.get("age")
         live.ages = {str(k): float(v) for k, v in ages.items() if isinstance(v, int | float)} \
             if isinstance(ages, Mapping) else {}
-        if agent == "leader" and "x0" in live.values:
-            x0 = np.asarray(live.values["x0"], dtype=float).ravel()
-            if not self.leader or t >= self.leader[-1][0]:
-                self.leader.append((t, x0.tolist()))
-        elif "x" in live.values:
-            x0 = self.leader_x0(t)
+
+    def _error(self, agent: str, live: LiveAgent) -> None:
+        recent = self._recent.get(agent)
+        if recent and self.leader:
+            # the error at the follower's latest tick that the leader's telemetry covers (files flush at their pace)
+            end = self.leader[-1][0]
+            k = len(recent) - 1
+            while k > 0 and recent[k][0] > end:
+                k -= 1
+            tx, xv = recent[k]
+            x0 = self.leader_x0(tx)
             if x0 is not None:
-                x = np.asarray(live.values["x"], dtype=float).ravel()
+                x = np.asarray(xv, dtype=float).ravel()
                 live.error = _norm(x - x0) if x.shape == x0.shape else None
+                live.error_t = tx

@@ -84,6 +84,20 @@ def test_live_run_counts_ticks_on_time_ages_and_the_tracking_error() -> None:
     for part in ("t=  0.15", "ticks      2", "on time  50.0%", "age max    70ms", "|x-x0|      0.3", "fault lost"):
         assert part in line, (part, line)
     assert plain_line(run) == "leader 3/100.0% | f1 2/50.0% 70ms e=0.3"
+    run.update("f1", [tick(0.5, 9.0)])  # ahead of the leader's telemetry: the error stays at its latest covered tick
+    assert (f1.t, f1.error_t, f1.error) == (0.5, 0.15, pytest.approx(0.3))
+    run.update("leader", [tick(0.5, 1.0, key="x0")])
+    run.update("f1", [])
+    assert (f1.error_t, f1.error) == (0.5, pytest.approx(8.0))
+
+
+def test_live_run_counts_records_it_cannot_read() -> None:
+    run = LiveRun(["leader", "f1"])
+    run.update("leader", [{"k": "tick", "t": 0.0, "v": {"x0": ["a"]}}, {"k": "tick", "t": "x"}])
+    run.update("leader", [tick(0.0, 0.0, key="x0")])
+    run.update("f1", [{"k": "tick", "t": 0.0, "v": {"x": [[1.0], 2.0]}, "age": {"leader": "old"}}])
+    assert run.refused == 2 and run.agents["leader"].ticks == 2 and run.agents["f1"].ticks == 1
+    assert run.agents["f1"].ages == {} and run.agents["f1"].error is None
 
 
 def test_without_a_known_rate_on_time_is_unknown_until_the_start_event_gives_the_speed() -> None:
