@@ -1,4 +1,4 @@
-"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | scenarios | check``."""
+"""The ``lftrack`` command line: ``simulate | run | agent | sweep | compose | collect | view | scenarios | check``."""
 
 from __future__ import annotations
 
@@ -31,6 +31,8 @@ examples:
   lftrack run paper-first-order --virtual            the agents in virtual time, with the file's faults
   lftrack run paper-first-order                      one process per agent over Zenoh on this machine
   lftrack sweep paper-first-order --jobs 2           delay x loss grid, heat maps and report.md
+  lftrack run paper-first-order --view               ... with a live web view (prints its URL)
+  lftrack view runs/paper-first-order-run-...        the live view of a run directory (running or finished)
 
 Scenario keys: docs/scenarios.md. Zenoh flags (-e, -l, -c, --cfg, --mode) are those of zenoh's own
 tools; without -c/--config the file named by $ZENOH_CONFIG is used."""
@@ -93,9 +95,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from lftrack import scenarios
     from lftrack.agents.analysis.report import summary_table
     from lftrack.agents.rundir import default_out_dir
+    from lftrack.agents.view.command import start_run_view
 
     scenario = scenarios.load(args.scenario)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "run")
+    start_run_view(args, out)
     if args.virtual:
         from lftrack.agents.runtime.virtual import run_virtual_to_dir
 
@@ -285,6 +289,7 @@ def _zenoh_options(args: argparse.Namespace) -> Any:
 
 def build_parser() -> argparse.ArgumentParser:
     import lftrack
+    from lftrack.agents.view.command import add_view_flags, add_view_parser
 
     parser = argparse.ArgumentParser(prog="lftrack", description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -306,6 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive, help="simulated seconds (default: the scenario's)")
     p.add_argument("--virtual", action="store_true", help="deterministic virtual time in one process")
     p.add_argument("--seed", type=int, default=0, help="seed of tick jitter and link faults (real and virtual alike)")
+    add_view_flags(p)
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("agent", help="run one agent (for other machines and containers)")
@@ -359,6 +365,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="exit 1 unless every follower's |x_i - x0| over the last 20 s is below BOUND "
                         "(default none)")
     p.set_defaults(handler=cmd_collect)
+
+    add_view_parser(sub)
 
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one a line")
     p.set_defaults(handler=cmd_scenarios)

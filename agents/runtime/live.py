@@ -10,6 +10,7 @@ summary (:mod:`~lftrack.agents.runtime.summary`) and the live view (:mod:`lftrac
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
@@ -22,6 +23,7 @@ import numpy as np
 
 __all__ = ["LiveAgent", "LiveRun", "TelemetryTail"]
 
+LEADER_HISTORY = 50_000  # leader ticks kept to interpolate x0 at a follower's time
 MAX_RECORD_BYTES = 4 << 20  # a telemetry record larger than this is not one an agent wrote
 
 
@@ -109,7 +111,8 @@ class LiveRun:
                  speed: float | None = None) -> None:
         self.agents: dict[str, LiveAgent] = {a: LiveAgent() for a in agents}
         self.rates, self.speed = dict(rates or {}), speed
-        self.leader: deque[tuple[float, list[float]]] = deque(maxlen=4096)  # (t, x0) of the leader's last ticks
+        self._lt: list[float] = []  # times of the leader's last LEADER_HISTORY ticks (increasing)
+        self._lx: list[list[float]] = []  # its x0 at those times
         self.events: list[dict[str, Any]] = []  # every event record, with its agent
         self.refused = 0  # tick records whose values could not be read (wrong types or shapes)
         self._recent: dict[str, deque[tuple[float, Any]]] = {}  # follower -> (t, x) of its last ticks
@@ -121,19 +124,22 @@ class LiveRun:
                 if a in self.rates and self.rates[a] > 0:
                     live.period_wall = 1.0 / self.rates[a] / self.speed
 
+    @property
+    def leader_end(self) -> float | None:
+        """The simulated time of the leader's latest tick read so far."""
+        return self._lt[-1] if self._lt else None
+
     def leader_x0(self, t: float) -> np.ndarray | None:
-        """The leader's x0 at ``t``, interpolated between its recent ticks (None before any or out of range)."""
-        if not self.leader or t < self.leader[0][0] - 1e-9:
+        """The leader's x0 at ``t``, interpolated between its recent ticks (None before them or well after)."""
+        lt = self._lt
+        if not lt or t < lt[0] - 1e-9:
             return None
-        k = len(self.leader) - 1
-        while k > 0 and self.leader[k - 1][0] > t:  # a follower's tick is near the leader's latest: scan back
-            k -= 1
-        t1, x1 = self.leader[k]
-        if t >= t1:
-            return np.asarray(x1) if t - t1 < 0.1 else None
-        t0, x0 = self.leader[k - 1] if k else self.leader[k]
+        k = bisect.bisect_right(lt, t)
+        if k == len(lt):
+            return np.asarray(self._lx[-1]) if t - lt[-1] < 0.1 else None
+        t0, t1 = lt[k - 1], lt[k]
         w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
-        return (1 - w) * np.asarray(x0) + w * np.asarray(x1)
+        return (1 - w) * np.asarray(self._lx[k - 1]) + w * np.asarray(self._lx[k])
 
     def update(self, agent: str, records: Iterable[Mapping[str, Any]]) -> None:
         """Fold ``agent``'s new records in: every tick is counted, the last one's values are kept."""
@@ -152,7 +158,8 @@ class LiveRun:
                     self._recent.setdefault(agent, deque(maxlen=1024)).append((float(t), rec["v"]["x"]))
                 last = rec
             elif kind == "event":
-                if rec.get("what") == "start" and isinstance(rec.get("speed"), int | float) and not self.speed:
+                speed = rec.get("speed")
+                if rec.get("what") == "start" and isinstance(speed, int | float) and speed > 0:  # the run's own
                     self.speed = float(rec["speed"])
                     self._set_periods()
                 live.events += 1
@@ -173,9 +180,12 @@ class LiveRun:
 
     def _leader_tick(self, t: float, rec: Mapping[str, Any]) -> None:
         values = rec.get("v")
-        if isinstance(values, Mapping) and "x0" in values and (not self.leader or t >= self.leader[-1][0]):
+        if isinstance(values, Mapping) and "x0" in values and (not self._lt or t >= self._lt[-1]):
             x0 = np.asarray(values["x0"], dtype=float).ravel()
-            self.leader.append((t, x0.tolist()))
+            self._lt.append(t)
+            self._lx.append(x0.tolist())
+            if len(self._lt) > 2 * LEADER_HISTORY:
+                del self._lt[:-LEADER_HISTORY], self._lx[:-LEADER_HISTORY]
 
     def _last_tick(self, agent: str, live: LiveAgent, t: float, rec: Mapping[str, Any]) -> None:
         live.t = t
@@ -187,9 +197,9 @@ class LiveRun:
 
     def _error(self, agent: str, live: LiveAgent) -> None:
         recent = self._recent.get(agent)
-        if recent and self.leader:
+        if recent and self._lt:
             # the error at the follower's latest tick that the leader's telemetry covers (files flush at their pace)
-            end = self.leader[-1][0]
+            end = self._lt[-1]
             k = len(recent) - 1
             while k > 0 and recent[k][0] > end:
                 k -= 1
