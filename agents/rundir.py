@@ -90,17 +90,19 @@ class RunDir:
                       metrics: Mapping[str, Any] | None = None,
                       extra_metrics: Mapping[str, Any] | None = None,
                       extra_sections: dict[str, str] | None = None, figures: bool = True,
-                      baseline: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
+                      baseline: Mapping[str, np.ndarray] | None = None,
+                      events: list[Mapping[str, Any]] | None = None) -> dict[str, Any]:
         """Time series (npz + csv + run.mcap), metrics.json, figures, report.md. Returns the metrics.
 
         ``metrics`` are the run's metrics when already computed (a distributed run's ``analyse_run``);
         by default they are computed here (``compute_metrics``, and ``deviation_from_ideal`` with ``ideal``).
         ``metrics["health"]`` is computed here when missing (``baseline``: the no-observer baseline run to
         compare with). ``extra_metrics`` join them either way. The health warnings go to ``status.json``.
+        ``events``: the agents' event records, for ``run.mcap``.
         """
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
-        mcap_record.write_mcap(self.path / "run.mcap", ts, meta, read_fault_files(self.path)[1])
+        mcap_record.write_mcap(self.path / "run.mcap", ts, meta, read_fault_files(self.path)[1], events or ())
         if metrics is None:
             metrics = metrics_mod.compute_metrics(ts, meta)
             if ideal is not None:

@@ -11,6 +11,8 @@ plug-ins), message log time = simulated time in ns:
   "agent": str, "label": str}``, the events of ``meta["faults"]``;
 - ``/faults/injected``: every fault the injector applied (virtual runs' ``fault_events.jsonl``: ``{"t", "kind",
   "link" | "agent" | "window", ...}``, a packet lost, delayed, reordered ...);
+- ``/events``: every event the agents recorded in their telemetry (``{"t", "agent", "what", ...}``: start,
+  fault, crash, restart, peer_lost, diverged ...);
 - a metadata record ``lftrack`` with the run description (``meta``) as JSON.
 
 Channels are written in time order; the file is written atomically next to ``timeseries.npz``.
@@ -28,10 +30,12 @@ import numpy as np
 
 from ._common import FOLLOWER_KEYS, LEADER_KEYS, atomic_open, follower_array, follower_ids, time_array, to_jsonable
 
-__all__ = ["FAULTS_TOPIC", "INJECTED_TOPIC", "SAMPLE_SCHEMA", "fault_events", "ns", "signal_topics", "write_mcap"]
+__all__ = ["EVENTS_TOPIC", "FAULTS_TOPIC", "INJECTED_TOPIC", "SAMPLE_SCHEMA", "fault_events", "ns", "signal_topics",
+           "write_mcap"]
 
 FAULTS_TOPIC = "/faults"
 INJECTED_TOPIC = "/faults/injected"
+EVENTS_TOPIC = "/events"
 
 SAMPLE_SCHEMA: dict[str, Any] = {
     "title": "lftrack.Sample", "type": "object",
@@ -57,6 +61,12 @@ INJECTED_SCHEMA: dict[str, Any] = {
                    "link": {"type": "string", "description": "src->dst, for a message fault"},
                    "agent": {"type": "string", "description": "for a crash or restart"}},
     "required": ["t", "kind"], "additionalProperties": True}
+
+EVENT_SCHEMA: dict[str, Any] = {
+    "title": "lftrack.AgentEvent", "type": "object",
+    "properties": {"t": {"type": "number", "description": "simulated time, s (the agent's clock)"},
+                   "agent": {"type": "string"}, "what": {"type": "string"}},
+    "required": ["t", "agent", "what"], "additionalProperties": True}
 
 
 def ns(t: float) -> int:
@@ -126,9 +136,9 @@ def _timed(events: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 
 def write_mcap(path: str | os.PathLike[str], ts: Mapping[str, np.ndarray], meta: Mapping[str, Any],
-               injected: Iterable[Mapping[str, Any]] = ()) -> None:
-    """Write ``ts``, the fault events of ``meta`` and the ``injected`` faults (``fault_events.jsonl``) as an MCAP
-    file at ``path`` (see the module docstring)."""
+               injected: Iterable[Mapping[str, Any]] = (), events: Iterable[Mapping[str, Any]] = ()) -> None:
+    """Write ``ts``, the fault events of ``meta``, the ``injected`` faults (``fault_events.jsonl``) and the agents'
+    ``events`` (telemetry event records with their ``agent``) as an MCAP file at ``path`` (see the module docstring)."""
     from mcap.writer import Writer
 
     t = time_array(ts)
@@ -143,11 +153,16 @@ def write_mcap(path: str | os.PathLike[str], ts: Mapping[str, np.ndarray], meta:
         channel[INJECTED_TOPIC] = writer.register_channel(
             INJECTED_TOPIC, "json", writer.register_schema("lftrack.InjectedFault", "jsonschema",
                                                            json.dumps(INJECTED_SCHEMA).encode()))
-        events = sorted([(e["t"], channel[FAULTS_TOPIC], e) for e in fault_events(meta)]
-                        + [(float(e["t"]), channel[INJECTED_TOPIC], e) for e in _timed(injected)],
-                        key=lambda item: item[0])
+        channel[EVENTS_TOPIC] = writer.register_channel(
+            EVENTS_TOPIC, "json", writer.register_schema("lftrack.AgentEvent", "jsonschema",
+                                                         json.dumps(EVENT_SCHEMA).encode()))
+        timed = sorted([(e["t"], channel[FAULTS_TOPIC], e) for e in fault_events(meta)]
+                       + [(float(e["t"]), channel[INJECTED_TOPIC], e) for e in _timed(injected)]
+                       + [(float(e["t"]), channel[EVENTS_TOPIC], {k: v for k, v in e.items() if k != "k"})
+                          for e in _timed(events)],
+                       key=lambda item: item[0])
         seq: dict[int, int] = {}
-        for cid, tm, payload in _messages(t, topics, events, channel):
+        for cid, tm, payload in _messages(t, topics, timed, channel):
             seq[cid] = seq.get(cid, 0) + 1
             writer.add_message(cid, log_time=ns(tm), data=payload, publish_time=ns(tm), sequence=seq[cid])
         writer.add_metadata("lftrack", {"meta": json.dumps(to_jsonable(meta), default=str)})

@@ -163,7 +163,8 @@ class LiveRun:
                     self.speed = float(rec["speed"])
                     self._set_periods()
                 live.events += 1
-                live.event = " ".join(str(rec.get(f, "")) for f in ("what", "kind", "link") if rec.get(f))[:60]
+                if rec.get("what") != "start":  # every agent starts: its last other event says more
+                    live.event = " ".join(str(rec.get(f, "")) for f in ("what", "kind", "link") if rec.get(f))[:60]
                 self.events.append({**rec, "agent": agent})
             elif kind == "stats":
                 live.stopped = True

@@ -212,8 +212,9 @@ def write_distributed_run(run: RunDir, scenario: Scenario, records: Records, *, 
              for name, a in net["agents"].items()]
     sections = {"Network": "\n".join(lines),
                 "Ideal overlay": f"Dashed grey: the ideal graph with Euler at dt = {dt:g} s (the agents' tick)."}
+    events = [{**r, "agent": r.get("agent", a)} for a, recs in records.items() for r in recs if r.get("k") == "event"]
     return run.write_results(analysis.ts, analysis.meta, ideal=analysis.ideal, metrics=analysis.metrics,
-                             extra_metrics=extra, extra_sections=sections)
+                             extra_metrics=extra, extra_sections=sections, events=events)
 
 
 def _fmt(value: float | None) -> str:

@@ -34,7 +34,7 @@ def _palette(n: int) -> list[str]:
     return [colours[k % len(colours)] for k in range(n)]
 
 
-def _waiting(doc: Document, run_dir: Path) -> None:
+def _waiting(doc: Document, run_dir: Path, telemetry: Path | None) -> None:
     """Until ``scenario.json`` is there (a run just started), a note; then the full view."""
     note = Div(text=f"<b>lftrack view</b>: waiting for {run_dir / 'scenario.json'} ...")
     doc.add_root(note)
@@ -44,19 +44,19 @@ def _waiting(doc: Document, run_dir: Path) -> None:
         if scenario is not None:
             doc.remove_periodic_callback(callback)
             doc.remove_root(note)
-            _build(doc, run_dir, ViewSource(run_dir, scenario))
+            _build(doc, run_dir, ViewSource(run_dir, scenario, telemetry=telemetry))
 
     callback = doc.add_periodic_callback(retry, POLL_MS)
 
 
-def build_document(doc: Document, run_dir: Path) -> None:
-    """Fill ``doc`` with the view of ``run_dir`` and keep it up to date."""
+def build_document(doc: Document, run_dir: Path, telemetry: Path | None = None) -> None:
+    """Fill ``doc`` with the view of ``run_dir`` (agents' files in ``telemetry``, default ``run_dir/agents``)."""
     doc.title = f"lftrack view: {run_dir.name}"
     scenario = load_scenario(run_dir)
     if scenario is None:
-        _waiting(doc, run_dir)
+        _waiting(doc, run_dir, telemetry)
     else:
-        _build(doc, run_dir, ViewSource(run_dir, scenario))
+        _build(doc, run_dir, ViewSource(run_dir, scenario, telemetry=telemetry))
 
 
 def _status(run_dir: Path) -> str:

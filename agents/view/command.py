@@ -18,6 +18,8 @@ def add_view_parser(sub: Any) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (lftrack run/simulate/collect --out)")
     p.add_argument("--port", type=_port, default=0, help="TCP port (default: a free one)")
     p.add_argument("--address", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine)")
+    p.add_argument("--telemetry", help="folder of the agents' telemetry files (default RUN_DIR/agents; for a "
+                                       "collect that is running, its --telemetry folder)")
     p.set_defaults(handler=cmd_view)
 
 
@@ -44,8 +46,13 @@ def cmd_view(args: argparse.Namespace) -> int:
         print(f"lftrack view: {run_dir} is not a directory; give a run directory (lftrack run --out DIR)",
               file=sys.stderr)
         return 2
-    serve(run_dir, address=args.address, port=args.port,
-          on_ready=lambda url: print(f"live view of {run_dir}: {url} (Ctrl-C to stop)", flush=True))
+    try:
+        serve(run_dir, address=args.address, port=args.port, telemetry=args.telemetry and Path(args.telemetry),
+              on_ready=lambda url: print(f"live view of {run_dir}: {url} (Ctrl-C to stop)", flush=True))
+    except OSError as exc:  # the port is taken, the address is not this machine's
+        print(f"lftrack view: cannot listen on {args.address}:{args.port}: {exc}; choose another --port/--address",
+              file=sys.stderr)
+        return 2
     return 0
 
 

@@ -26,8 +26,10 @@ def free_port(address: str = "127.0.0.1") -> int:
 class ViewServer:
     """A Bokeh server of the view of ``run_dir`` at ``http://address:port/``."""
 
-    def __init__(self, run_dir: Path, *, address: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, run_dir: Path, *, address: str = "127.0.0.1", port: int = 0,
+                 telemetry: Path | None = None) -> None:
         self.run_dir, self.address = Path(run_dir).resolve(), address
+        self.telemetry = None if telemetry is None else Path(telemetry).resolve()
         self.port = port or free_port(address)
         self._server: Any = None
 
@@ -44,7 +46,7 @@ class ViewServer:
 
         from lftrack.agents.view.app import build_document
 
-        app = Application(FunctionHandler(partial(_document, run_dir=self.run_dir, build=build_document)))
+        app = Application(FunctionHandler(partial(build_document, run_dir=self.run_dir, telemetry=self.telemetry)))
         origins = [f"{h}:{self.port}" for h in ("localhost", "127.0.0.1", self.address)]
         self._server = Server({"/": app}, address=self.address, port=self.port, allow_websocket_origin=origins,
                               num_procs=1, check_unused_sessions_milliseconds=5000,
@@ -58,13 +60,10 @@ class ViewServer:
             self._server = None
 
 
-def _document(doc: Any, *, run_dir: Path, build: Any) -> None:
-    build(doc, run_dir)
-
-
-def serve(run_dir: Path, *, address: str = "127.0.0.1", port: int = 0, on_ready: Any = None) -> None:
+def serve(run_dir: Path, *, address: str = "127.0.0.1", port: int = 0, telemetry: Path | None = None,
+          on_ready: Any = None) -> None:
     """Serve until cancelled (SIGINT/SIGTERM): ``lftrack view``."""
-    server = ViewServer(run_dir, address=address, port=port)
+    server = ViewServer(run_dir, address=address, port=port, telemetry=telemetry)
 
     async def main() -> None:
         server.start()

@@ -85,14 +85,17 @@ class ViewSource:
     """The rows and state of the live view of ``run_dir`` (see the module docstring)."""
 
     def __init__(self, run_dir: Path, scenario: Scenario, *, step: float | None = None,
-                 max_bytes: int = 1 << 20) -> None:
+                 max_bytes: int = 1 << 20, telemetry: Path | None = None) -> None:
+        """``telemetry``: the folder of the agents' files (default ``run_dir/agents``; ``lftrack collect
+        --telemetry``'s folder while a collected run goes)."""
         self.dir = Path(run_dir)
+        self.telemetry = Path(telemetry) if telemetry is not None else self.dir / "agents"
         self.graph = graph_of(scenario)
         self.step = step or max(scenario.simulation.record_dt, scenario.duration / 2000)
         self.senders = {a: sorted(s for s, d in self.graph.links if d == a) for a in self.graph.agents}
         self.live = LiveRun(self.graph.agents, rates={a: 1 / p for a, p in self.graph.period.items()},
                             speed=scenario.runtime.speed)  # until an agent's start event says
-        self.tails = {a: TelemetryTail(self.dir / "agents" / f"{a}.telemetry", max_bytes=max_bytes)
+        self.tails = {a: TelemetryTail(self.telemetry / f"{a}.telemetry", max_bytes=max_bytes)
                       for a in self.live.agents}  # the leader first (LiveRun keeps the order given)
         self._played = False  # a run directory without telemetry: timeseries.npz, played once
         self._last: dict[str, float] = {}
@@ -112,7 +115,7 @@ class ViewSource:
         return update
 
     def _new_records(self) -> Iterator[tuple[str, list[dict[str, Any]]]]:
-        if (self.dir / "agents").is_dir() or self._played:
+        if self.telemetry.is_dir() or self._played:
             for agent, tail in self.tails.items():
                 yield agent, tail.poll()
             return

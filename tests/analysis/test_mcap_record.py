@@ -13,8 +13,9 @@ import pytest
 from mcap.reader import make_reader
 
 import lftrack
-from lftrack.agents.analysis.mcap_record import FAULTS_TOPIC, INJECTED_TOPIC, ns, signal_topics
+from lftrack.agents.analysis.mcap_record import EVENTS_TOPIC, FAULTS_TOPIC, INJECTED_TOPIC, ns, signal_topics
 from lftrack.agents.analysis.timeseries_io import load_npz
+from lftrack.agents.runtime.telemetry import read_records
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -35,6 +36,10 @@ def read_mcap(path: Path) -> tuple[dict[str, list[tuple[int, dict[str, Any]]]], 
             messages[channel.topic].append((message.log_time, json.loads(message.data)))
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     return messages, encodings, metadata
+
+
+def lftrack_records(out: Path) -> dict[str, list[dict[str, Any]]]:
+    return {p.stem: read_records(p) for p in (out / "agents").glob("*.telemetry")}
 
 
 def check_round_trip(out: Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
@@ -64,6 +69,10 @@ def test_a_faulted_virtual_run_has_every_sample_and_every_fault_event(tmp_path: 
     assert any(e["kind"] == "lost" for e in injected)
     assert sorted((stamp, m["kind"]) for stamp, m in messages[INJECTED_TOPIC]) == sorted(
         (ns(e["t"]), e["kind"]) for e in injected)
+    recorded = [(a, r) for a, recs in lftrack_records(out).items() for r in recs if r["k"] == "event"]
+    assert sorted((stamp, m["agent"], m["what"]) for stamp, m in messages[EVENTS_TOPIC]) == sorted(
+        (ns(r["t"]), a, r["what"]) for a, r in recorded)
+    assert ("f3", "crash") in {(m["agent"], m["what"]) for _, m in messages[EVENTS_TOPIC]}
 
 
 def test_a_simulated_run_in_the_plane_has_two_components_per_sample(tmp_path: Path) -> None:
