@@ -1,5 +1,5 @@
 """The ``lftrack`` command line: ``simulate | run | replay | agent | host | sweep | compose | collect | certs | status |
-scenarios | check``.
+view | scenarios | check``.
 
 Exit codes: 0 done; 1 the run failed or was degraded (an agent died, a write failed during the run: the run
 directory says why); 2 bad input (a scenario, a flag, an ``--out`` that cannot be used); 130 interrupted.
@@ -56,6 +56,8 @@ examples:
   lftrack run paper-first-order --virtual            the agents in virtual time, with the file's faults
   lftrack run paper-first-order                      one process per agent over Zenoh on this machine
   lftrack sweep paper-first-order --jobs 2           delay x loss grid, heat maps and report.md
+  lftrack run paper-first-order --view               ... with a live web view (prints its URL)
+  lftrack view runs/paper-first-order-run-...        the live view of a run directory (running or finished)
 
 Scenario keys: docs/scenarios.md. Zenoh flags (-e, -l, -c, --cfg, --mode) are those of zenoh's own
 tools; without -c/--config the file named by $ZENOH_CONFIG is used."""
@@ -149,10 +151,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from lftrack import scenarios
     from lftrack.agents.analysis.report import summary_table
     from lftrack.agents.rundir import default_out_dir
+    from lftrack.agents.view.command import start_run_view
 
     scenario = scenarios.load(args.scenario)
     _check_size(scenario, args)
     out = Path(args.out) if args.out else default_out_dir(scenario.name, "run")
+    start_run_view(args, out)
     if args.engine == "batch" and not args.virtual:
         print("lftrack run: --engine batch needs --virtual (real agents are processes)", file=sys.stderr)
         return 2
@@ -496,6 +500,7 @@ def cmd_certs(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     import lftrack
+    from lftrack.agents.view.command import add_view_flags, add_view_parser
 
     parser = argparse.ArgumentParser(prog="lftrack", description=DESCRIPTION, epilog=EPILOG,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -534,6 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents-per-process", type=_agents_per_process, default=1, metavar="K",
                    help="real runs: K agents per process on one Zenoh session (`lftrack host`), or 'auto' "
                         "(one process per core); default 1")
+    add_view_flags(p)
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("replay", help="re-execute a run's agents from their records; exit 1 unless it matches",
@@ -632,6 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an extra DNS name or IP address every certificate is valid for (repeatable)")
     p.add_argument("--days", type=positive_int, default=30, help="validity of the certificates in days")
     p.set_defaults(handler=cmd_certs)
+
+    add_view_parser(sub)
 
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one a line")
     p.set_defaults(handler=cmd_scenarios)

@@ -35,9 +35,10 @@ import numpy as np
 
 from lftrack.agents.analysis import divergence as divergence_mod
 from lftrack.agents.analysis import health as health_mod
+from lftrack.agents.analysis import mcap_record, timeseries_io
 from lftrack.agents.analysis import metrics as metrics_mod
 from lftrack.agents.analysis import report as report_mod
-from lftrack.agents.analysis import timeseries_io
+from lftrack.agents.analysis.faults import read_fault_files
 from lftrack.agents.runlock import (
     DirLock,
     RunDirError,
@@ -208,19 +209,22 @@ class RunDir:
                       metrics: Mapping[str, Any] | None = None,
                       extra_metrics: Mapping[str, Any] | None = None,
                       extra_sections: dict[str, str] | None = None, figures: bool = True,
-                      baseline: Mapping[str, np.ndarray] | None = None) -> dict[str, Any]:
-        """Time series (npz + csv), metrics.json, figures, report.md. Returns the metrics.
+                      baseline: Mapping[str, np.ndarray] | None = None,
+                      events: list[Mapping[str, Any]] | None = None) -> dict[str, Any]:
+        """Time series (npz + csv + run.mcap), metrics.json, figures, report.md. Returns the metrics.
 
         ``metrics`` are the run's metrics when already computed (a distributed run's ``analyse_run``);
         by default they are computed here (``compute_metrics``, and ``deviation_from_ideal`` with ``ideal``).
         ``metrics["health"]`` is computed here when missing (``baseline``: the no-observer baseline run to
         compare with). ``extra_metrics`` join them either way. The health warnings go to ``status.json``.
+        ``events``: the agents' event records, for ``run.mcap``.
         """
         diverged = divergence_mod.divergence(ts, meta, metrics)
         if diverged:
             self.finish("diverged", diverged)
         timeseries_io.save_npz(self.path / "timeseries.npz", ts, meta)
         timeseries_io.save_csv(self.path / "timeseries.csv", ts, meta)
+        mcap_record.write_mcap(self.path / "run.mcap", ts, meta, read_fault_files(self.path)[1], events or ())
         if metrics is None:
             metrics = metrics_mod.compute_metrics(ts, meta)
             if ideal is not None:

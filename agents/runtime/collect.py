@@ -42,6 +42,7 @@ from lftrack.agents.runtime.coordinator import START_LEAD_S, START_REPEATS, Coor
 from lftrack.agents.runtime.deaths import died_event, summary
 from lftrack.agents.runtime.launch import interruptible
 from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.agents.runtime.summary import LiveSummary
 from lftrack.agents.runtime.telemetry_stream import StreamAssembler, fill_holes
 from lftrack.scenarios import Scenario
 from lftrack.transport import keys
@@ -275,6 +276,10 @@ async def _coordinate(scenario: Scenario, opts: CollectOptions, zenoh_options: A
     try:
         coordinator = RejoiningCoordinator(transport, opts.run, scenario.agent_ids, speed=speed, duration=duration,
                                            start_token=opts.start_token)
+        coordinator.display = LiveSummary(opts.telemetry or out / "agents", scenario.agent_ids, duration,
+                                          f"collect {opts.run}",
+                                          rates={a: scenario.runtime.rate_of(a) for a in scenario.agent_ids},
+                                          speed=speed, from_end=True)  # earlier runs' segments are not this run
         started = time.monotonic()
         await coordinator.wait_present(opts.presence_timeout)
         presence_s = time.monotonic() - started

@@ -35,6 +35,7 @@ from lftrack.agents.runtime.deaths import mark_deaths, summary
 from lftrack.agents.runtime.host import group_mesh, host_groups, link_group_logs, per_agent
 from lftrack.agents.runtime.process import LAUNCHER_PID_ENV, START_TOKEN_ENV
 from lftrack.agents.runtime.results import write_distributed_run
+from lftrack.agents.runtime.summary import LiveSummary
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.scenarios import Scenario
 from lftrack.transport import keys
@@ -150,6 +151,9 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
         try:
             coordinator = Coordinator(transport, run, scenario.agent_ids, speed=speed, duration=duration,
                                       start_token=token)
+            coordinator.display = LiveSummary(out / "agents", scenario.agent_ids, duration, f"run {run}",
+                                              rates={a: scenario.runtime.rate_of(a) for a in scenario.agent_ids},
+                                              speed=speed)
             started = time.monotonic()
             await coordinator.wait_present(presence_timeout, procs)
             presence_s = time.monotonic() - started
