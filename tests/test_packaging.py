@@ -42,5 +42,8 @@ def test_the_wheel_holds_the_packages_and_the_shipped_scenarios(wheel: zipfile.Z
                    "lftrack/transport/wire.py", "lftrack/scenarios/loader.py",
                    "lftrack/scenarios/paper-first-order.toml"):
         assert module in names, module
+    for folder in ("agents", "transport", "scenarios"):  # every module of the checkout, under lftrack/
+        for module in (ROOT / folder).rglob("*.py"):
+            assert f"lftrack/{module.relative_to(ROOT)}" in names, f"the wheel lacks {module.relative_to(ROOT)}"
     shipped = {p.name for p in (ROOT / "scenarios").glob("*.toml")}
     assert {Path(n).name for n in names if n.startswith("lftrack/scenarios/") and n.endswith(".toml")} == shipped

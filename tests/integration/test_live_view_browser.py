@@ -5,8 +5,10 @@ README's ``docs/img/live-view.png`` is made so)."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -68,8 +70,10 @@ def wait_for(condition: Any, what: str, proc: subprocess.Popen[str], limit: floa
 
 
 def test_the_live_view_follows_a_real_run(browser: Any, tmp_path: Path) -> None:
+    """A run far longer than the test (600 simulated s): the view attaches while it goes, whatever the machine's
+    load, and the test ends it with SIGINT (``interrupted``, exit 130) once the page has followed it."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "lftrack", "run", "paper-first-order", "--duration", "30",
+    proc = subprocess.Popen([sys.executable, "-m", "lftrack", "run", "paper-first-order", "--duration", "600",
                              "--view", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             stdin=subprocess.DEVNULL, cwd=tmp_path)
     try:
@@ -91,10 +95,12 @@ def test_the_live_view_follows_a_real_run(browser: Any, tmp_path: Path) -> None:
             Path(os.environ["LFTRACK_SCREENSHOTS"]).mkdir(parents=True, exist_ok=True)
             shutil.copy(shot, Path(os.environ["LFTRACK_SCREENSHOTS"]) / "live-view.png")
         assert shot.stat().st_size > 10_000
-        stdout, stderr = proc.communicate(timeout=200)
-        assert proc.returncode == 0, stderr
-        assert f"run directory: {out}" in stdout and (out / "run.mcap").is_file()
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode == 130, stderr
+        assert json.loads((out / "status.json").read_text())["state"] == "interrupted"
     finally:
         if proc.poll() is None:
             proc.terminate()
-            proc.communicate(timeout=60)
+        if proc.stdout is not None and not proc.stdout.closed:
+            proc.communicate(timeout=60)  # and its pipes closed, whatever happened
