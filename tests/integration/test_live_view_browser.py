@@ -50,17 +50,25 @@ def browser() -> Iterator[Any]:
                 "--window-size=1400,1500"):
         options.add_argument(arg)
     driver = webdriver.Chrome(service=Service(DRIVER), options=options)
+    driver.set_script_timeout(60)  # a loaded machine: the page's scripts may wait for the CPU
     try:
         yield driver
     finally:
         driver.quit()
 
 
-def wait_for(condition: Any, what: str, proc: subprocess.Popen[str], limit: float = 120.0) -> Any:
-    """Poll ``condition()`` until it is truthy; fail (with the run's output) if the run ends or ``limit`` passes."""
+def wait_for(condition: Any, what: str, proc: subprocess.Popen[str], limit: float = 180.0) -> Any:
+    """Poll ``condition()`` until it is truthy; fail (with the run's output) if the run ends or ``limit`` passes.
+
+    A script that times out in a browser starved of CPU counts as "not yet"."""
+    from selenium.common.exceptions import TimeoutException
+
     deadline = time.monotonic() + limit
     while time.monotonic() < deadline:
-        value = condition()
+        try:
+            value = condition()
+        except TimeoutException:
+            value = None
         if value:
             return value
         if proc.poll() is not None:
