@@ -55,8 +55,6 @@ x-agent: &agent
     - lftrack-agent
   environment:
     LFTRACK_START_TOKEN: "${LFTRACK_START_TOKEN:-}"
-  volumes:
-    - "telemetry:/runs"
   healthcheck:
     test: [CMD-SHELL, "[ -n \"$$LFTRACK_ROUTER\" ] || grep -q \":1D17 00000000:0000 0A\" /proc/net/tcp"]
     interval: 1s
@@ -68,9 +66,8 @@ services:
   leader:
     <<: *agent
     command: [--scenario, paper-first-order, --id, leader, --out, /runs/telemetry, --start-timeout, "86400",
-              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f1:7447"]
+              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f1:7447", --linger, "120"]
     volumes:
-      - "telemetry:/runs"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
       - "${LFTRACK_CERTS:-./certs}/run.json:/certs/run.json:ro"
@@ -83,9 +80,9 @@ services:
   f1:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f1, --out, /runs/telemetry, --start-timeout, "86400",
-              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f2:7447", -e, "tls/f5:7447"]
+              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f2:7447", -e, "tls/f5:7447",
+              --linger, "120"]
     volumes:
-      - "telemetry:/runs"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
       - "${LFTRACK_CERTS:-./certs}/run.json:/certs/run.json:ro"
@@ -100,9 +97,8 @@ services:
   f2:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f2, --out, /runs/telemetry, --start-timeout, "86400",
-              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f3:7447"]
+              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f3:7447", --linger, "120"]
     volumes:
-      - "telemetry:/runs"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
       - "${LFTRACK_CERTS:-./certs}/run.json:/certs/run.json:ro"
@@ -115,9 +111,8 @@ services:
   f3:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f3, --out, /runs/telemetry, --start-timeout, "86400",
-              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f4:7447"]
+              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f4:7447", --linger, "120"]
     volumes:
-      - "telemetry:/runs"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
       - "${LFTRACK_CERTS:-./certs}/run.json:/certs/run.json:ro"
@@ -130,9 +125,8 @@ services:
   f4:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f4, --out, /runs/telemetry, --start-timeout, "86400",
-              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f5:7447"]
+              --secure, /certs, -l, "tls/0.0.0.0:7447", -e, "tls/f5:7447", --linger, "120"]
     volumes:
-      - "telemetry:/runs"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
       - "${LFTRACK_CERTS:-./certs}/run.json:/certs/run.json:ro"
@@ -145,9 +139,8 @@ services:
   f5:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f5, --out, /runs/telemetry, --start-timeout, "86400",
-              --secure, /certs, -l, "tls/0.0.0.0:7447"]
+              --secure, /certs, -l, "tls/0.0.0.0:7447", --linger, "120"]
     volumes:
-      - "telemetry:/runs"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
       - "${LFTRACK_CERTS:-./certs}/run.json:/certs/run.json:ro"
@@ -172,15 +165,14 @@ services:
         fi
         exec lftrack collect "$$@"
       - lftrack-collect
-    command: [--scenario, paper-first-order, --telemetry, /runs/telemetry, --out, /out,
-              --speed, "${LFTRACK_SPEED:-1}", --duration, "${LFTRACK_DURATION:-60}",
+    command: [--scenario, paper-first-order, --out, /out, --speed, "${LFTRACK_SPEED:-1}",
+              --duration, "${LFTRACK_DURATION:-60}",
               --require-tracking, "${LFTRACK_REQUIRE_TRACKING:-none}", --secure, /certs,
               -e, "tls/leader:7447", -e, "tls/f1:7447", -e, "tls/f2:7447", -e, "tls/f3:7447",
               -e, "tls/f4:7447", -e, "tls/f5:7447"]
     environment:
       LFTRACK_START_TOKEN: "${LFTRACK_START_TOKEN:-}"
     volumes:
-      - "telemetry:/runs:ro"
       - "${LFTRACK_RUN_DIR:-./runs/compose}:/out"
       - "${LFTRACK_CERTS:-./certs}/ca.pem:/certs/ca.pem:ro"
       - "${LFTRACK_CERTS:-./certs}/acl.json5:/certs/acl.json5:ro"
@@ -201,5 +193,3 @@ services:
       f5:
         condition: service_healthy
 
-volumes:
-  telemetry:

@@ -52,8 +52,6 @@ x-agent: &agent
   environment:
     LFTRACK_ROUTER: "${LFTRACK_ROUTER:-}"
     LFTRACK_START_TOKEN: "${LFTRACK_START_TOKEN:-}"
-  volumes:
-    - "telemetry:/runs"
   healthcheck:
     test: [CMD-SHELL, "[ -n \"$$LFTRACK_ROUTER\" ] || grep -q \":1D17 00000000:0000 0A\" /proc/net/tcp"]
     interval: 1s
@@ -66,7 +64,7 @@ services:
     <<: *agent
     command: [--scenario, paper-first-order, --id, leader, --run, "${LFTRACK_RUN:-compose}",
               --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
-              -e, "tcp/f1:7447"]
+              -e, "tcp/f1:7447", --linger, "120"]
     depends_on:
       f1:
         condition: service_healthy
@@ -75,7 +73,7 @@ services:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f1, --run, "${LFTRACK_RUN:-compose}",
               --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
-              -e, "tcp/f2:7447", -e, "tcp/f5:7447"]
+              -e, "tcp/f2:7447", -e, "tcp/f5:7447", --linger, "120"]
     depends_on:
       f2:
         condition: service_healthy
@@ -86,7 +84,7 @@ services:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f2, --run, "${LFTRACK_RUN:-compose}",
               --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
-              -e, "tcp/f3:7447"]
+              -e, "tcp/f3:7447", --linger, "120"]
     depends_on:
       f3:
         condition: service_healthy
@@ -95,7 +93,7 @@ services:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f3, --run, "${LFTRACK_RUN:-compose}",
               --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
-              -e, "tcp/f4:7447"]
+              -e, "tcp/f4:7447", --linger, "120"]
     depends_on:
       f4:
         condition: service_healthy
@@ -104,7 +102,7 @@ services:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f4, --run, "${LFTRACK_RUN:-compose}",
               --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
-              -e, "tcp/f5:7447"]
+              -e, "tcp/f5:7447", --linger, "120"]
     depends_on:
       f5:
         condition: service_healthy
@@ -112,7 +110,8 @@ services:
   f5:
     <<: *agent
     command: [--scenario, paper-first-order, --id, f5, --run, "${LFTRACK_RUN:-compose}",
-              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447"]
+              --out, /runs/telemetry, --start-timeout, "86400", -l, "tcp/0.0.0.0:7447",
+              --linger, "120"]
 
   collector:
     image: "${LFTRACK_IMAGE:-lftrack:latest}"
@@ -132,8 +131,8 @@ services:
         fi
         exec lftrack collect "$$@"
       - lftrack-collect
-    command: [--scenario, paper-first-order, --run, "${LFTRACK_RUN:-compose}", --telemetry, /runs/telemetry,
-              --out, /out, --speed, "${LFTRACK_SPEED:-1}", --duration, "${LFTRACK_DURATION:-60}",
+    command: [--scenario, paper-first-order, --run, "${LFTRACK_RUN:-compose}", --out, /out,
+              --speed, "${LFTRACK_SPEED:-1}", --duration, "${LFTRACK_DURATION:-60}",
               --require-tracking, "${LFTRACK_REQUIRE_TRACKING:-none}", -e, "tcp/leader:7447",
               -e, "tcp/f1:7447", -e, "tcp/f2:7447", -e, "tcp/f3:7447", -e, "tcp/f4:7447",
               -e, "tcp/f5:7447"]
@@ -141,7 +140,6 @@ services:
       LFTRACK_ROUTER: "${LFTRACK_ROUTER:-}"
       LFTRACK_START_TOKEN: "${LFTRACK_START_TOKEN:-}"
     volumes:
-      - "telemetry:/runs:ro"
       - "${LFTRACK_RUN_DIR:-./runs/compose}:/out"
     depends_on:
       leader:
@@ -166,5 +164,3 @@ services:
     init: true
     command: [-l, "tcp/0.0.0.0:7447", --no-multicast-scouting]
 
-volumes:
-  telemetry:

@@ -321,8 +321,13 @@ def cmd_compose(args: argparse.Namespace) -> int:
     from lftrack.agents.compose import compose_file
 
     out = Path(args.out) if args.out else None
-    text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out,
-                        pythonpath=args.pythonpath, secure=args.secure, per_container=args.agents_per_container)
+    try:
+        text = compose_file(args.scenario, run=args.run, speed=args.speed, image=args.image, out=out,
+                            pythonpath=args.pythonpath, secure=args.secure, per_container=args.agents_per_container,
+                            swarm=args.swarm)
+    except ValueError as exc:  # flags that do not go together (a bad scenario is handled by main)
+        print(f"lftrack compose: {exc}", file=sys.stderr)
+        return 2
     if out is None:
         sys.stdout.write(text)
     else:
@@ -600,6 +605,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents-per-container", type=positive_int, default=1, metavar="K",
                    help="K agents per container on one Zenoh session (`lftrack host`; services host1, host2, ...); "
                         "default 1, one container per agent")
+    p.add_argument("--swarm", action="store_true", help="the stack for `docker stack deploy` on Docker Swarm (no "
+                   "build, depends_on or router profile; restart policies; the collector on a manager node)")
     p.set_defaults(handler=cmd_compose)
 
     p = sub.add_parser("collect", help="coordinate agents started elsewhere (compose, other machines), then merge")
@@ -639,7 +646,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--days", type=positive_int, default=30, help="validity of the certificates in days")
     p.set_defaults(handler=cmd_certs)
 
-    add_view_parser(sub)
+    add_view_parser(sub, add_zenoh_flags=_add_zenoh_flags, zenoh_options=_zenoh_options)
 
     p = sub.add_parser("scenarios", help="list the shipped scenarios, one a line")
     p.set_defaults(handler=cmd_scenarios)

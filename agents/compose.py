@@ -3,8 +3,10 @@
 Every agent listens on ``tcp/0.0.0.0:7447`` in its own container and dials the neighbours it talks to
 with a larger index (:func:`lftrack.agents.runtime.launch.mesh`, endpoints ``tcp/<service>:7447``); it starts
 once those are healthy (their port is open). The ``collector`` service (``lftrack collect``) dials
-every agent, coordinates the run and writes the run directory into ``${LFTRACK_RUN_DIR}``. The agents'
-telemetry goes through the named volume ``telemetry``. With ``--agents-per-container K`` the services are
+every agent, coordinates the run and writes the run directory into ``${LFTRACK_RUN_DIR}``. No volume is
+shared: each agent writes its telemetry file inside its own container and streams it over Zenoh; the collector
+rebuilds every file from the stream and fetches what it missed from the agent, which lingers for it after the end
+(``--linger``, :mod:`lftrack.agents.runtime.telemetry_stream`). With ``--agents-per-container K`` the services are
 ``host1``, ``host2``, ... each running K agents with ``lftrack host`` on one Zenoh session (grouped and connected
 as ``lftrack run --agents-per-process K`` does: :mod:`lftrack.agents.runtime.host`).
 
@@ -43,7 +45,8 @@ __all__ = ["DEFAULT_IMAGE", "PORT", "ROUTER_IMAGE", "compose_file", "render"]
 DEFAULT_IMAGE = "lftrack:latest"
 ROUTER_IMAGE = "eclipse/zenoh:1.10.2"  # the zenoh version of eclipse-zenoh in pyproject.toml
 PORT = 7447
-TELEMETRY = "/runs/telemetry"  # inside the volume mounted on /runs (owned by the image's user)
+TELEMETRY = "/runs/telemetry"  # in each container's own file system (/runs is owned by the image's user)
+LINGER_S = 120  # after the end, an agent serves its telemetry file until the collector releases it (or this long)
 PLUGINS = "/plugins"  # where --pythonpath is mounted in every container
 CERTS = "/certs"  # where a secure stack mounts each container's own certificate files
 CERTS_HOST = "${LFTRACK_CERTS:-./certs}"  # the host folder of `lftrack certs`, in a secure stack
@@ -127,7 +130,7 @@ def cert_mounts(ident: str) -> list[str]:
 
 def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, speed: float | None = None,
            image: str = DEFAULT_IMAGE, scenario_mount: str | None = None, plugins: str | None = None,
-           secure: bool = False, per_container: int = 1) -> str:
+           secure: bool = False, per_container: int = 1, swarm: bool = False) -> str:
     """The compose file of ``scenario``; agents load it as ``scenario_ref`` (a shipped name, or a path
     inside the containers that ``scenario_mount`` ("host:container:ro") provides). Without ``run``, the run id is
     ``${LFTRACK_RUN:-compose}``. ``plugins``: a host folder mounted read-only on :data:`PLUGINS` and put on every
@@ -139,7 +142,15 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
 
     ``per_container`` > 1: services ``host1``, ``host2``, ... each run that many agents (``lftrack host``,
     :func:`~lftrack.agents.runtime.host.groups_of`) on one Zenoh session (not with ``secure``: a container would
-    need the keys of several agents)."""
+    need the keys of several agents).
+
+    ``swarm``: the same stack for ``docker stack deploy`` (Docker Swarm, which spans machines and shares no
+    volumes): no ``build``/``depends_on``/router profile (the stack format has none; agents and collector retry
+    their connections until every service is up), restart policies instead (agents restart, the collector runs
+    once), and the collector placed on a manager node, whose folder gets the run directory."""
+    if swarm and secure:
+        raise ValueError("--swarm and --secure do not go together yet: a secure stack bind-mounts each agent's key "
+                         "from the host, which a swarm's other nodes do not have")
     if secure and per_container != 1:
         raise ValueError("--secure and --agents-per-container do not go together: each container holds only its "
                          "own agent's key")
@@ -148,7 +159,8 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
                           *(["--run", run] if run is not None else []), *(["--speed", _fmt(speed)] if speed else []),
                           *(["--image", image] if image != DEFAULT_IMAGE else []),
                           *(["--pythonpath", plugins] if plugins else []), *(["--secure"] if secure else []),
-                          *(["--agents-per-container", str(per_container)] if per_container != 1 else [])])
+                          *(["--agents-per-container", str(per_container)] if per_container != 1 else []),
+                          *(["--swarm"] if swarm else [])])
     run = RUN_ENV_DEFAULT if run is None and not secure else run
     scheme = "tls" if secure else "tcp"
     speed = speed or scenario.runtime.speed
@@ -163,7 +175,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
               else f"{len(groups)} containers of up to {per_container} agents")
     supervisor = _AGENT_SUPERVISOR.replace("lftrack agent", "lftrack host") if hosted else _AGENT_SUPERVISOR
     deps = {a: [e.split("/")[1].split(":")[0] for e in dials[a]] for a in agents}
-    mounts = (["telemetry:/runs"] + ([scenario_mount] if scenario_mount else [])
+    mounts = (([scenario_mount] if scenario_mount else [])
               + ([f"{plugins}:{PLUGINS}:ro"] if plugins else []))
     pythonpath = [f"    PYTHONPATH: {PLUGINS}"] if plugins else []
     head = [
@@ -172,8 +184,9 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
         f"# Generated by `{generator}`; regenerate it instead of editing it.",
         "#",
         *(_secure_head(source) if secure else []),
-        "#   docker-compose up --abort-on-container-exit --exit-code-from collector",
-        "#   docker-compose down -v",
+        *(_SWARM_HEAD if swarm else
+          ["#   docker-compose up --abort-on-container-exit --exit-code-from collector",
+           "#   docker-compose down -v"]),
         "#",
         "# Environment (all optional):",
         f"#   LFTRACK_IMAGE             image of agents and collector (default {image})",
@@ -184,21 +197,19 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
         "#   LFTRACK_RUN_DIR           host folder for the run directory (default ./runs/compose)",
         "#   LFTRACK_UID, LFTRACK_GID  owner of that folder, the collector runs as it (default 1000:1000)",
         *(["#   LFTRACK_CERTS             host folder of `lftrack certs` (default ./certs)"] if secure else
-          ["#   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447 with --profile router"]),
+          ["#   LFTRACK_ROUTER            client/router topology: e.g. tcp/router:7447"
+           + ("" if swarm else " with --profile router")]),
         *(["#   LFTRACK_RUN               run id of the stack (default compose); the estimates of each start flow",
            "#                             under <run>-<t0 in ms>, so packets of an earlier run never match"]
           if run == RUN_ENV_DEFAULT else []),
         "#   LFTRACK_START_TOKEN       a secret for collector and agents: agents take only starts signed with it",
         "#                             (default none: any peer on the stack's network can start the agents)",
-        *([] if secure else
+        *([] if secure or swarm else
           ["#   ZENOH_ROUTER_IMAGE        image of the router (default the official one, pulled from Docker Hub)"]),
         "",
         "x-agent: &agent",
         f"  image: {_q('${LFTRACK_IMAGE:-' + image + '}')}",
-        "  build:",
-        "    context: .",
-        "    args:",
-        f"      BASE_IMAGE: {_q('${LFTRACK_BASE_IMAGE:-python:3.11-slim}')}",
+        *([] if swarm else _BUILD),
         "  init: true",
         "  entrypoint:",
         "    - /bin/sh",
@@ -210,14 +221,15 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
         *([] if secure else [f"    LFTRACK_ROUTER: {_q('${LFTRACK_ROUTER:-}')}"]),
         f"    LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         *pythonpath,
-        "  volumes:",
-        *[f"    - {_q(m)}" for m in mounts],
+        *(["  volumes:", *[f"    - {_q(m)}" for m in mounts]] if mounts else []),
         "  healthcheck:",
         "    test: " + _flow(["CMD-SHELL", _HEALTH], 10),
         "    interval: 1s",
         "    timeout: 3s",
         "    retries: 30",
         "  stop_grace_period: 5s",
+        *(["  deploy:", "    endpoint_mode: dnsrr  # a service name is its task's address (no virtual IP in between)",
+           "    restart_policy:", "      condition: any", "      delay: 1s"] if swarm else []),
         "",
         "services:",
     ]
@@ -227,16 +239,16 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
         command = (partial(host_command, scenario_ref, members[a]) if hosted
                    else partial(agent_command, scenario_ref, a))
         cmd = command(run=run, out=TELEMETRY, start_timeout=86400, listen=[f"{scheme}/0.0.0.0:{PORT}"],
-                      connect=dials[a], secure=CERTS if secure else None)[1:]
+                      connect=dials[a], secure=CERTS if secure else None, extra=["--linger", str(LINGER_S)])[1:]
         body += [f"  {a}:", "    <<: *agent", "    command: " + _flow(cmd, 13)]
         if secure:  # its own certificate and key besides the common mounts (a list replaces the anchor's)
             body += ["    volumes:", *[f"      - {_q(m)}" for m in [*mounts, *cert_mounts(a)]]]
-        if deps[a]:
+        if deps[a] and not swarm:
             body += ["    depends_on:"]
             for d in deps[a]:
                 body += [f"      {d}:", "        condition: service_healthy"]
         body.append("")
-    cmd = ["--scenario", scenario_ref, *(["--run", run] if run else []), "--telemetry", TELEMETRY, "--out", "/out",
+    cmd = ["--scenario", scenario_ref, *(["--run", run] if run else []), "--out", "/out",
            "--speed", f"${{LFTRACK_SPEED:-{_fmt(speed)}}}",
            "--duration", f"${{LFTRACK_DURATION:-{_fmt(scenario.duration)}}}",
            "--require-tracking", "${LFTRACK_REQUIRE_TRACKING:-none}", *(["--secure", CERTS] if secure else [])]
@@ -245,10 +257,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
     body += [
         "  collector:",
         f"    image: {_q('${LFTRACK_IMAGE:-' + image + '}')}",
-        "    build:",
-        "      context: .",
-        "      args:",
-        f"        BASE_IMAGE: {_q('${LFTRACK_BASE_IMAGE:-python:3.11-slim}')}",
+        *([] if swarm else ["  " + line for line in _BUILD]),
         "    init: true",
         f"    user: {_q('${LFTRACK_UID:-1000}:${LFTRACK_GID:-1000}')}",
         "    entrypoint:",
@@ -263,17 +272,30 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
         f"      LFTRACK_START_TOKEN: {_q('${LFTRACK_START_TOKEN:-}')}",
         *["  " + line for line in pythonpath],
         "    volumes:",
-        *[f"      - {_q(m)}" for m in ["telemetry:/runs:ro", *mounts[1:], "${LFTRACK_RUN_DIR:-./runs/compose}:/out",
+        *[f"      - {_q(m)}" for m in [*mounts, "${LFTRACK_RUN_DIR:-./runs/compose}:/out",
                                     *(cert_mounts(COORDINATOR) if secure else [])]],
-        "    depends_on:",
-        *[line for a in agents for line in (f"      {a}:", "        condition: service_healthy")],
+        *(["    deploy:", "      restart_policy:", "        condition: none", "      placement:",
+           "        constraints: [node.role == manager]"] if swarm else
+          ["    depends_on:",
+           *[line for a in agents for line in (f"      {a}:", "        condition: service_healthy")]]),
         "",
-        *([] if secure else _ROUTER_SERVICE),
-        "volumes:",
-        "  telemetry:",
+        *([] if secure or swarm else _ROUTER_SERVICE),
     ]
     return "\n".join(head + body) + "\n"
 
+
+_BUILD = ["  build:", "    context: .", "    args:",
+          f"      BASE_IMAGE: {_q('${LFTRACK_BASE_IMAGE:-python:3.11-slim}')}"]
+
+_SWARM_HEAD = [
+    "# Docker Swarm: agents may run on any node of the swarm (an overlay network joins them, no volume is",
+    "# shared); the collector runs on a manager and writes the run directory into its LFTRACK_RUN_DIR.",
+    "# The image must be on every node (or in a registry they share). Then, on a manager:",
+    "#",
+    "#   docker stack deploy --resolve-image never -c docker-stack.yml lftrack",
+    "#   docker service ps lftrack_collector   # Complete once the run directory is written",
+    "#   docker stack rm lftrack",
+]
 
 _ROUTER_SERVICE = [
     "  # Client/router topology (not used unless LFTRACK_ROUTER is set):",
@@ -301,7 +323,7 @@ def _secure_head(source: str) -> list[str]:
 
 def compose_file(name_or_path: str, *, run: str | None = None, speed: float | None = None,
                  image: str = DEFAULT_IMAGE, out: Path | None = None, pythonpath: str | Path | None = None,
-                 secure: bool = False, per_container: int = 1) -> str:
+                 secure: bool = False, per_container: int = 1, swarm: bool = False) -> str:
     """:func:`render` for a shipped scenario name or a scenario file (bind-mounted, relative to ``out``'s folder);
     ``pythonpath``: a folder of algorithm plug-ins, bind-mounted the same way and put on ``PYTHONPATH``;
     ``secure``: the secure stack (:func:`render`)."""
@@ -322,8 +344,8 @@ def compose_file(name_or_path: str, *, run: str | None = None, speed: float | No
     shipped = {p.resolve(): name for name, p in scenarios.shipped().items()}
     if path in shipped:
         return render(scenario, scenario_ref=shipped[path], run=run, speed=speed, image=image, plugins=plugins,
-                      secure=secure, per_container=per_container)
+                      secure=secure, per_container=per_container, swarm=swarm)
     inside = f"/scenario/{path.name}"
     return render(scenario, scenario_ref=inside, run=run, speed=speed, image=image,
                   scenario_mount=f"{relative(path)}:{inside}:ro", plugins=plugins, secure=secure,
-                  per_container=per_container)
+                  per_container=per_container, swarm=swarm)

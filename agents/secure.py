@@ -9,7 +9,10 @@ and one certificate per agent id and for the ``coordinator``: common name = the 
 - default deny, on both flows;
 - an agent may put only on its own links of the graph (``lftrack/<run>-$*/<me>/<dst>``: the data keys of any
   start of this run, :func:`lftrack.transport.keys.data_run_id`) and declare only its own liveliness token;
-- only the coordinator may put the start (``lftrack/<run>/control/start``) and declare the coordinator's token;
+- an agent may stream only its own telemetry (put on ``.../control/telemetry/<me>``) and serve only its own file
+  (declare the queryable ``.../control/files/<me>`` and reply on it);
+- only the coordinator may put the start (``lftrack/<run>/control/start``) and the release
+  (``.../control/release``), query the agents' files and declare the coordinator's token;
 - every session of the run may declare subscribers and liveliness subscribers on ``lftrack/**`` and receive
   (egress) anything under ``lftrack/**``.
 
@@ -78,20 +81,25 @@ def acl_config(scenario: Scenario, run: str) -> dict[str, Any]:
         {"id": "replies", "permission": "allow", "flows": ["ingress"], "messages": ["reply"],
          "key_exprs": [keys.alive_pattern(run), keys.coordinator_key(run)]},
         {"id": "coordinator", "permission": "allow", "flows": ["ingress"], "messages": ["put", "liveliness_token"],
-         "key_exprs": [keys.control_key(run), keys.coordinator_key(run)]},
+         "key_exprs": [keys.control_key(run), keys.coordinator_key(run), keys.release_key(run)]},
+        {"id": "coordinator-fetch", "permission": "allow", "flows": ["ingress"], "messages": ["query"],
+         "key_exprs": [keys.files_pattern(run)]},
     ]
     subjects: list[dict[str, Any]] = [{"id": "run", "cert_common_names": [*agents, COORDINATOR]},
                                       {"id": COORDINATOR, "cert_common_names": [COORDINATOR]}]
     policies: list[dict[str, Any]] = [{"id": "everyone", "rules": ["observe", "receive", "replies"],
                                        "subjects": ["run"]},
-                                      {"id": COORDINATOR, "rules": ["coordinator"], "subjects": [COORDINATOR]}]
+                                      {"id": COORDINATOR, "rules": ["coordinator", "coordinator-fetch"],
+                                       "subjects": [COORDINATOR]}]
     for agent, targets in _links(scenario, run).items():
         rules.append({"id": f"own-{agent}", "permission": "allow", "flows": ["ingress"],
                       "messages": ["put", "liveliness_token"],
                       "key_exprs": [*(f"lftrack/{data}/{agent}/{dst}" for dst in targets),
-                                    keys.alive_key(run, agent)]})
+                                    keys.alive_key(run, agent), keys.telemetry_key(run, agent)]})
+        rules.append({"id": f"serve-{agent}", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["declare_queryable", "reply"], "key_exprs": [keys.files_key(run, agent)]})
         subjects.append({"id": agent, "cert_common_names": [agent]})
-        policies.append({"id": f"own-{agent}", "rules": [f"own-{agent}"], "subjects": [agent]})
+        policies.append({"id": f"own-{agent}", "rules": [f"own-{agent}", f"serve-{agent}"], "subjects": [agent]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

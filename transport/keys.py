@@ -43,6 +43,7 @@ __all__ = [
     "data_key",
     "data_run_id",
     "files_key",
+    "files_pattern",
     "follower_id",
     "inbox_key",
     "key_matches",
@@ -151,6 +152,11 @@ def telemetry_pattern(run: str) -> str:
 def files_key(run: str, agent: str) -> str:
     """Key of ``agent``'s telemetry file queryable: ``lftrack/<run>/control/files/<agent>``."""
     return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/files/{validate_agent_id(agent)}"
+
+
+def files_pattern(run: str) -> str:
+    """Every agent's telemetry file queryable: ``lftrack/<run>/control/files/*``."""
+    return f"{PREFIX}/{validate_run_id(run)}/{CONTROL}/files/*"
 
 
 def release_key(run: str) -> str:

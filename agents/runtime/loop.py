@@ -92,6 +92,7 @@ async def run_agent(shell: AgentShell, transport: Transport, plan: TickPlan, *, 
             shell.missed(skipped)
             k += 1 + skipped
     finally:
+        shell.ended = True  # messages still arriving (a lingering agent stays subscribed) are not this run's input
         telemetry.write(shell.stats_record())  # stamped with the last tick, as in virtual time
         telemetry.flush()
     return shell.statistics()

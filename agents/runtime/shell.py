@@ -89,6 +89,7 @@ class AgentShell:
         self._rejected_from: dict[str, Counter[str]] = {}
         self._ticks = self._missed = 0
         self.diverged = False
+        self.ended = False  # set when the run ended: later payloads are ignored (its records are closed)
         self.last_t = 0.0  # time of the last tick
 
     @property
@@ -97,6 +98,8 @@ class AgentShell:
 
     def on_data(self, key: str, payload: bytes, now: float) -> None:
         """One payload from the network, received at ``now``: kept, or counted as rejected. Never raises WireError."""
+        if self.ended:
+            return
         try:
             msg = decode(payload)
             check_envelope(msg, key=key, run=self.run, me=self.id, neighbours=self.core.senders)

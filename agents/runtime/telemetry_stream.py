@@ -221,6 +221,15 @@ class StreamAssembler:
             out.append((pos, top))
         return [(a, b) for a, b in out if b > a]
 
+    def prefix(self) -> int:
+        """How many bytes from the start are all here (what a reader may take as the file so far)."""
+        return self._ends[0] if self._starts and self._starts[0] == 0 else 0
+
+    def read(self, start: int, stop: int) -> bytes:
+        """Bytes ``[start, stop)`` of the copy as it stands."""
+        self._file.flush()
+        return os.pread(self._file.fileno(), max(0, stop - start), start)
+
     def close(self) -> None:
         if not self._file.closed:
             if self.size is not None:

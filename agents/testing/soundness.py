@@ -12,7 +12,9 @@ change whether the run is explained by its records. :func:`run_problems` checks 
 - **messages flow**: every follower heard from every neighbour it listens to, and kept at least
   ``min_delivery`` of what they sent it (the links' own loss, if the scenario injects any, is allowed for).
   Estimates travel with Zenoh's ``DROP`` congestion control, so a starved machine loses some: the default
-  floor, one half, says that a link works, not how well.
+  floor, a quarter, says that a link works, not how well (a compose run at load 10-11 on two cores kept 0.50 on
+  f4->f3, its receiver killed and restarted; half was the floor before). A life killed before its ``stats``
+  record counts the inputs it recorded.
 
 An empty list means the run is sound. Tracking quality is a property of the algorithms: test it in virtual
 time, where it is deterministic.
@@ -20,6 +22,7 @@ time, where it is deterministic.
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +30,9 @@ from typing import Any
 from lftrack.agents.rundir import read_status
 from lftrack.agents.runtime.replay import format_replay, replay_run, run_scenario_of
 from lftrack.agents.runtime.telemetry import read_records
+from lftrack.transport.errors import WireError
 from lftrack.transport.faults import FaultModel
+from lftrack.transport.wire import decode
 
 __all__ = ["assert_sound", "run_problems", "tick_accounting"]
 
@@ -71,7 +76,7 @@ def tick_accounting(records: Sequence[Mapping[str, Any]], rate_hz: float) -> lis
     return out
 
 
-def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float = 0.5,
+def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float = 0.25,
                  replay: bool = True) -> list[str]:
     """Everything wrong with the run directory ``run_dir`` that no CPU load excuses (empty: sound)."""
     run_dir = Path(run_dir)
@@ -96,7 +101,7 @@ def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float 
     g = scenario.graph
     for i, fid in enumerate(g.ids):
         senders = [g.ids[j] for j in g.neighbours(i)] + (["leader"] if g.b[i] > 0 else [])
-        received = _summed(records.get(fid, []), "received")
+        received = _received(records.get(fid, []))
         for src in senders:
             sent = _summed(records.get(src, []), "sent").get(fid, 0)
             kept = received.get(src, 0)
@@ -106,6 +111,30 @@ def run_problems(run_dir: Path, *, state: str = "complete", min_delivery: float 
             elif not kept:
                 problems.append(f"{src}->{fid}: no message arrived")
     return problems
+
+
+def _received(records: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """Messages an agent kept, per sender: each process life's ``stats``; a life killed before writing one counts
+    the inputs it recorded (``rx``: handed to its core after every check), else it is not counted."""
+    total: dict[str, int] = {}
+    lives: list[list[Mapping[str, Any]]] = []
+    for r in records:  # process lives only (a virtual restart's life shares the one stats record at the end)
+        if (r.get("k") == "event" and r.get("what") == "start") or not lives:
+            lives.append([])
+        lives[-1].append(r)
+    for life in lives:
+        if any(r.get("k") == "stats" for r in life):
+            counts = _summed(life, "received")
+        else:
+            counts = {}
+            for r in life:
+                if r.get("k") == "rx":
+                    with contextlib.suppress(WireError, TypeError):
+                        src = decode(r["p"]).src
+                        counts[src] = counts.get(src, 0) + 1
+        for src, n in counts.items():
+            total[src] = total.get(src, 0) + n
+    return total
 
 
 def _summed(records: Sequence[Mapping[str, Any]], name: str) -> dict[str, int]:

@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import socket
 import threading
+from collections.abc import Awaitable, Callable
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -61,8 +62,9 @@ class ViewServer:
 
 
 def serve(run_dir: Path, *, address: str = "127.0.0.1", port: int = 0, telemetry: Path | None = None,
-          on_ready: Any = None) -> None:
-    """Serve until cancelled (SIGINT/SIGTERM): ``lftrack view``."""
+          on_ready: Any = None, also: Callable[[], Awaitable[None]] | None = None) -> None:
+    """Serve until cancelled (SIGINT/SIGTERM): ``lftrack view``; ``also()`` runs beside the server on its loop
+    (the mirror of ``lftrack view --run``), and its failure ends the serving."""
     server = ViewServer(run_dir, address=address, port=port, telemetry=telemetry)
 
     async def main() -> None:
@@ -70,6 +72,7 @@ def serve(run_dir: Path, *, address: str = "127.0.0.1", port: int = 0, telemetry
         if on_ready is not None:
             on_ready(server.url)
         try:
+            await (also() if also is not None else asyncio.Event().wait())
             await asyncio.Event().wait()
         finally:
             server.stop()

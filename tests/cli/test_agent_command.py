@@ -99,7 +99,7 @@ def test_compose_services_run_agent_command(spy: Spy) -> None:
         assert ["agent", *cmd] == returned
         assert parsed(["agent", *cmd]) == expected(
             scenario="paper-first-order", id=agent, run="stack", out=compose.TELEMETRY, start_timeout=86400.0,
-            listen=[f"tcp/0.0.0.0:{compose.PORT}"], connect=dials[agent])
+            listen=[f"tcp/0.0.0.0:{compose.PORT}"], connect=dials[agent], linger=float(compose.LINGER_S))
 
 
 def test_agent_command_is_exact_and_refuses_a_bare_string() -> None:

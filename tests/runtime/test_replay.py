@@ -117,3 +117,13 @@ def test_the_replay_command_says_so_with_its_exit_code(recorded: Path, tmp_path:
     _rewrite(recorded, tmp_path / "bad", "f2", lambda rs: [r for r in rs if r["k"] != "rx" or r["t"] < 3.0])
     bad = cli(str(tmp_path / "bad"))
     assert bad.returncode == 1 and "DIFFERS" in bad.stdout
+
+
+def test_a_killed_life_counts_the_inputs_it_recorded(recorded: Path, tmp_path: Path) -> None:
+    """f1's stats record gone (a kill before the end): what it kept from its neighbours is counted from its rx
+    records; without those either, nothing arrived on its links as far as the records tell."""
+    _rewrite(recorded, tmp_path / "killed", "f1", lambda records: [r for r in records if r["k"] != "stats"])
+    assert run_problems(tmp_path / "killed", min_delivery=0.5, replay=False) == []
+    _rewrite(recorded, tmp_path / "deaf", "f1", lambda records: [r for r in records if r["k"] not in ("stats", "rx")])
+    problems = run_problems(tmp_path / "deaf", replay=False)
+    assert sorted(problems) == [f"{src}->f1: f1 kept 0 of 1001 messages (< 0.25)" for src in ("f2", "f5", "leader")]

@@ -113,3 +113,32 @@ def test_real_time_and_virtual_shells_agree_exactly(name: str, tmp_path: Path) -
     stats_virtual.pop("faults")
     assert stats_real == stats_virtual
     assert stats_real["rejected"] == {"malformed": 9, "not_neighbour": 6} and stats_real["stale"] > 0
+
+
+def test_messages_after_the_end_are_ignored(tmp_path: Path) -> None:
+    """A lingering agent stays subscribed after its run: a neighbour's late message must not reach the closed
+    telemetry (it raised 'telemetry ... is closed' in the subscriber's callback) nor the statistics."""
+    scenario = scenarios.load("paper-first-order")
+
+    async def main() -> tuple[AgentShell, Transport]:
+        bus = MemoryBus(asyncio.get_running_loop())
+        transport, sender = bus.connect(AGENT), bus.connect("script")
+        with TelemetryWriter(tmp_path / "f2.telemetry") as telemetry:
+            shell = AgentShell(cores_for(scenario, RUN)[AGENT], run=RUN, record=telemetry.write, record_inputs=True)
+            await run_agent(shell, transport, TickPlan(t0=0.0, rate_hz=RATE, duration=DURATION),
+                            telemetry=telemetry, clock=ScriptedClock([], sender))
+        before = shell.statistics()
+        msg = Message(RUN, "f1", AGENT, 0, DURATION, {q: np.zeros(1) for q in scenario.algorithm.shared})
+        sender.publish(data_key(RUN, "f1", AGENT), encode(msg))
+        await asyncio.sleep(0.01)  # delivered (call_soon) to a shell whose run ended
+        assert shell.statistics() == before
+        return shell, transport
+
+    loop = asyncio.new_event_loop()
+    errors: list[dict] = []
+    loop.set_exception_handler(lambda _, context: errors.append(context))
+    try:
+        loop.run_until_complete(main())
+    finally:
+        loop.close()
+    assert errors == []

@@ -24,6 +24,7 @@ from lftrack import scenarios
 from lftrack.agents.cli import main
 from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.telemetry import read_records
+from lftrack.agents.runtime.telemetry_stream import Chunk, decode_chunk, encode_chunk
 from lftrack.agents.runtime.virtual import simulate_virtual, summarize
 from lftrack.agents.secure import COORDINATOR, SecureError, acl_config, secure_cfg, write_certs
 from lftrack.transport import keys
@@ -56,10 +57,14 @@ def test_access_control_follows_the_graph() -> None:
     acl = acl_config(SC, RUN)
     assert acl["enabled"] and acl["default_permission"] == "deny"
     rules = {r["id"]: r for r in acl["rules"]}
-    assert rules["own-leader"]["key_exprs"] == [f"lftrack/{RUN}-$*/leader/f1", keys.alive_key(RUN, "leader")]
+    assert rules["own-leader"]["key_exprs"] == [f"lftrack/{RUN}-$*/leader/f1", keys.alive_key(RUN, "leader"),
+                                                keys.telemetry_key(RUN, "leader")]
     assert rules["own-f1"]["key_exprs"] == [f"lftrack/{RUN}-$*/f1/f2", f"lftrack/{RUN}-$*/f1/f5",
-                                            keys.alive_key(RUN, "f1")]
-    assert rules["coordinator"]["key_exprs"] == [keys.control_key(RUN), keys.coordinator_key(RUN)]
+                                            keys.alive_key(RUN, "f1"), keys.telemetry_key(RUN, "f1")]
+    assert rules["serve-f1"]["key_exprs"] == [keys.files_key(RUN, "f1")]  # its own file, nobody else's
+    assert rules["coordinator"]["key_exprs"] == [keys.control_key(RUN), keys.coordinator_key(RUN),
+                                                 keys.release_key(RUN)]
+    assert rules["coordinator-fetch"]["messages"] == ["query"]  # only the coordinator asks for files
     policies = {p["id"]: p for p in acl["policies"]}
     assert policies["coordinator"]["subjects"] == [COORDINATOR] and policies["own-f3"]["subjects"] == ["f3"]
     subjects = {s["id"]: s for s in acl["subjects"]}
@@ -69,9 +74,10 @@ def test_access_control_follows_the_graph() -> None:
             owner = rule["id"].removeprefix("own-")
             for key in rule["key_exprs"]:
                 if owner == COORDINATOR:
-                    assert key in (keys.control_key(RUN), keys.coordinator_key(RUN)), key
+                    assert key in (keys.control_key(RUN), keys.coordinator_key(RUN), keys.release_key(RUN)), key
                 else:
-                    assert key.split("/")[2] == owner or key == keys.alive_key(RUN, owner), key
+                    assert key.split("/")[2] == owner or key in (keys.alive_key(RUN, owner),
+                                                                 keys.telemetry_key(RUN, owner)), key
 
 
 def test_secure_cfg_checks_the_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -110,13 +116,20 @@ def _session_config(certs: Path | None, ident: str, *, eager: bool = True) -> ze
     return ZenohOptions(cfg=cfg).build_config()
 
 
+def _query(session: zenoh.Session, key: str) -> list[bytes]:
+    """The payloads of the successful replies to a query of the first bytes of a telemetry file."""
+    return [r.ok.payload.to_bytes() for r in session.get(f"{key}?from=0;to=64", timeout=5.0) if r.ok is not None]
+
+
 @pytest.mark.integration
 @pytest.mark.timeout(600)
 def test_a_secure_run_shuts_out_outsiders_and_confines_an_insider(tmp_path: Path) -> None:
     """``lftrack run --secure``: a plain peer and a peer with another CA's certificate cannot connect (nothing
     they put arrives, not even as a refusal); with f2's stolen certificate, forged leader messages and starts are
     dropped by Zenoh's access control before any agent sees them, and what f2 may still send on its own links
-    meets the agents' own checks ('future' at f3). The genuine traffic flows on every link of the graph and the
+    meets the agents' own checks ('future' at f3). Telemetry streams only from its owner: f2's chunks forged on
+    f3's telemetry key never reach a session with the coordinator's certificate, f3's own do, and only the
+    coordinator's session may query an agent's file. The genuine traffic flows on every link of the graph and the
     run completes; its tracking is printed."""
     _, vm = summarize(SC, simulate_virtual(SC, duration=DURATION, progress=False).records, duration=DURATION)
     out = tmp_path / "run"
@@ -128,6 +141,7 @@ def test_a_secure_run_shuts_out_outsiders_and_confines_an_insider(tmp_path: Path
         run = live.run_id()
         foreign = write_certs(SC, tmp_path / "foreign", run=run)  # same names, another CA
         insider = Attacker(endpoints, config=_session_config(out / "secure", "f2"))
+        observer = Attacker(endpoints, config=_session_config(out / "secure", COORDINATOR))
         # zenoh's default retry period for them (1 s, doubling): a peer that hammers TLS handshakes costs the
         # agents CPU, which no access control can refuse (the module docstring)
         outsiders = [Attacker([e.replace("tls/", "tcp/") for e in endpoints],
@@ -143,18 +157,26 @@ def test_a_secure_run_shuts_out_outsiders_and_confines_an_insider(tmp_path: Path
                                                                                        "u0": np.zeros(1)})
                     a.put(keys.data_key(data_run, "leader", "f1"), encode(leader))
                     a.put(keys.control_key(run), encode_start(StartMessage(time.time() + 1, DURATION, 2.0)))
+                if a is insider:  # another agent's telemetry: dropped by the ACL
+                    for k in range(forged):
+                        a.put(keys.telemetry_key(run, "f3"), encode_chunk(Chunk(10**6 + k, b"FORGED")))
                 if a is insider:  # its own link: allowed by the ACL, refused by the agent
                     for k in range(forged):
                         own = Message(data_run, "f2", "f3", 10**9 + k, 1e300,
                                       {q: np.array([50.0]) for q in SC.algorithm.shared})
                         a.put(keys.data_key(data_run, "f2", "f3"), encode(own))
+            fetched = {who: _query(a.session, keys.files_key(run, "f3")) for who, a in (("coordinator", observer),
+                                                                                      ("f2", insider))}
         finally:
-            for a in [insider, *outsiders]:
+            for a in [insider, *outsiders, observer]:
                 a.close()
         metrics = live.wait()
     finally:
         live.kill()
     assert metrics["launcher"]["secure"] is True
+    streamed = [decode_chunk(p) for _, p in observer.captured(lambda k: k == keys.telemetry_key(run, "f3"))]
+    assert streamed and not any(b"FORGED" in c.data for c in streamed), "f3's telemetry: genuine only"
+    assert fetched["coordinator"] and fetched["f2"] == [], fetched  # the coordinator may read f3's file, f2 not
     assert json.loads((out / "status.json").read_text())["state"] == "complete"
     sec = metrics["security"]
     slack = metrics["network"]["agents"]["f3"]["overflowed"]  # an overloaded f3 may drop some unread
