@@ -58,6 +58,8 @@ examples:
   lftrack sweep paper-first-order --jobs 2           delay x loss grid, heat maps and report.md
   lftrack run paper-first-order --view               ... with a live web view (prints its URL)
   lftrack view runs/paper-first-order-run-...        the live view of a run directory (running or finished)
+  lftrack view --run demo --scenario S -e tcp/A:7447  the live view of run demo on other machines, over Zenoh
+  lftrack compose paper-first-order --swarm          the stack for docker stack deploy (Docker Swarm)
 
 Scenario keys: docs/scenarios.md. Zenoh flags (-e, -l, -c, --cfg, --mode) are those of zenoh's own
 tools; without -c/--config the file named by $ZENOH_CONFIG is used."""
