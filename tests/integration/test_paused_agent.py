@@ -16,23 +16,16 @@ import numpy as np
 import pytest
 
 from lftrack.agents.runtime.telemetry import read_records
+from lftrack.agents.testing.processes import agent_processes
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 
 def _pid_of(agent: str, telemetry: Path) -> int:
     """The agent process whose command line has ``--id agent`` and ``--out telemetry``."""
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            args = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        words = [a.decode(errors="replace") for a in args]
-        if "agent" in words and f"{agent}" in words and str(telemetry) in words:
-            return int(entry.name)
-    raise AssertionError(f"no process of {agent} with --out {telemetry}")
+    found = [pid for pid, args in agent_processes(str(telemetry), agent).items() if str(telemetry) in args]
+    assert found, f"no process of {agent} with --out {telemetry}"
+    return found[0]
 
 
 def _ticks(path: Path) -> list[dict]:

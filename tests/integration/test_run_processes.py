@@ -34,6 +34,7 @@ from lftrack import scenarios
 from lftrack.agents.analysis.timeseries_io import load_npz
 from lftrack.agents.runtime.launch import run_to_dir
 from lftrack.agents.runtime.virtual import run_virtual_to_dir
+from lftrack.agents.testing.processes import agent_processes
 from lftrack.agents.testing.soundness import assert_sound
 
 pytestmark = [pytest.mark.integration]
@@ -70,19 +71,6 @@ def test_paper_scenario_agents_track_in_virtual_time(tmp_path: Path, name: str, 
     assert metrics["deviation_from_ideal"]["x"]["rms"] < dev_rms
 
 
-def _agent_pids(marker: str) -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            if marker in cmdline and " agent " in cmdline:
-                pids.append(int(entry.name))
-    return pids
-
-
 def test_sigint_to_the_launcher_leaves_no_agent_and_says_so(tmp_path: Path) -> None:
     out = tmp_path / "interrupted"
     proc = subprocess.Popen([sys.executable, "-m", "lftrack", "run", "paper-first-order", "--out", str(out),
@@ -97,14 +85,14 @@ def test_sigint_to_the_launcher_leaves_no_agent_and_says_so(tmp_path: Path) -> N
             time.sleep(0.2)
         else:
             pytest.fail("the agents never started")
-        assert len(_agent_pids(str(out))) == 6
+        assert len(agent_processes(str(out))) == 6
         os.kill(proc.pid, signal.SIGINT)
         output, _ = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, output.decode()
-    assert _agent_pids(str(out)) == []
+    assert agent_processes(str(out)) == {}
     status = json.loads((out / "status.json").read_text())
     assert status["state"] == "interrupted" and "SIGINT" in status["detail"]
     assert not (out / "metrics.json").exists()

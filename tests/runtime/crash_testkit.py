@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 
 from lftrack.agents.runtime.telemetry import read_records
+from lftrack.agents.testing.processes import agent_processes
 
 LONG = 120.0  # seconds: the deadline of every wait (a condition is polled, never a sleep)
 
@@ -42,18 +43,7 @@ def wait_for(condition: Callable[[], Any], what: str, timeout: float = LONG, eve
 
 def agent_pids(out: Path, agent: str | None = None) -> list[int]:
     """Pids of the ``lftrack agent`` processes writing into ``out/agents`` (of ``agent`` only, if given)."""
-    marker = str(Path(out) / "agents").encode()
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            argv = (entry / "cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"agent" in argv and marker in argv and (agent is None or agent.encode() in argv):
-            pids.append(int(entry.name))
-    return pids
+    return sorted(agent_processes(str(Path(out) / "agents"), agent))
 
 
 def ticks(path: Path) -> list[dict[str, Any]]:

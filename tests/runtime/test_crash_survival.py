@@ -42,8 +42,11 @@ def _survivor_ran_to_the_end(out: Path, agent: str, rate: float) -> None:
 
 
 def _dead_agent_marked(out: Path, metrics: dict[str, Any], victim: str) -> float:
-    """The victim's ``died`` event: SIGKILL, at its last flushed tick. Returns that time."""
-    last_t = ticks(out / "agents" / f"{victim}.telemetry")[-1]["t"]
+    """The victim's ``died`` event: SIGKILL, at its last flushed record (a tick, or a message that arrived after
+    it). Returns that time."""
+    records = read_records(out / "agents" / f"{victim}.telemetry")
+    last_t = max(r["t"] for r in records if isinstance(r.get("t"), int | float) and r.get("what") != "died")
+    assert last_t - ticks(out / "agents" / f"{victim}.telemetry")[-1]["t"] < 0.5  # within a flush of its last tick
     (death,) = metrics["deaths"]
     assert (death["agent"], death["signal"], death["exit_code"]) == (victim, "SIGKILL", -signal.SIGKILL)
     assert death["t"] == last_t and KILL_AFTER < last_t < DURATION

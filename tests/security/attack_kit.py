@@ -23,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from lftrack.agents.testing.processes import agent_processes, argument_of
 from lftrack.transport import keys
 from lftrack.transport.errors import WireError
 from lftrack.transport.wire import decode
@@ -31,13 +32,6 @@ SCENARIO = "paper-first-order"
 DURATION = 40.0  # simulated s: the 20 s tail window is [20, 40], after the transient
 SPEED = 2.0  # 20 wall seconds per run
 ATTACK_AT = 24.0  # simulated s: inside the tail window, early enough to see its effect there
-
-
-def _cmdline(pid: str) -> list[str]:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
-    except OSError:
-        return []
 
 
 @dataclass
@@ -71,11 +65,8 @@ class LiveRun:
         deadline = time.monotonic() + timeout
         marker = str(self.out)
         while time.monotonic() < deadline:
-            found: dict[str, str] = {}
-            for pid in filter(str.isdigit, os.listdir("/proc")):
-                args = _cmdline(pid)
-                if "agent" in args and any(marker in a for a in args) and "-l" in args and "--id" in args:
-                    found[args[args.index("--id") + 1]] = args[args.index("-l") + 1]
+            found = {argument_of(args, "--id"): argument_of(args, "-l") for args in agent_processes(marker).values()
+                     if "-l" in args and "--id" in args}
             if len(found) == agents:
                 return found
             if self.proc is not None and self.proc.poll() is not None:
@@ -85,10 +76,9 @@ class LiveRun:
 
     def run_id(self) -> str:
         """The run id the agents were given (``--run``), read from their command lines."""
-        for pid in filter(str.isdigit, os.listdir("/proc")):
-            args = _cmdline(pid)
-            if "agent" in args and any(str(self.out) in a for a in args) and "--run" in args:
-                return args[args.index("--run") + 1]
+        for args in agent_processes(str(self.out)).values():
+            if "--run" in args:
+                return str(argument_of(args, "--run"))
         raise AssertionError(f"no agent of {self.out} is running")
 
     def wait(self, timeout: float = 180.0) -> dict[str, Any]:
