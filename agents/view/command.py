@@ -93,6 +93,11 @@ def _view_over_zenoh(args: argparse.Namespace) -> int:
         return 2
     scenario = scenarios.load(args.scenario)
     options = args.zenoh_options(args)
+    try:
+        options.build_config()  # a bad endpoint or --cfg entry: said now, not from inside the server
+    except ValueError as exc:
+        print(f"lftrack view: {exc}", file=sys.stderr)
+        return 2
     folder = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix=f"lftrack-view-{args.run}-"))
     mirror = RunMirror(scenario, args.run, folder)
 

@@ -224,6 +224,9 @@ CASES: tuple[Case, ...] = (
           "--config", "no such file"),
     _flag("zenoh-cfg", "`collect --cfg novalue`", "collect --scenario {good} --cfg novalue", "--cfg",
           "KEY:VALUE"),
+    _flag("view-endpoint", "`view --run r -e nonsense`", "view --run r --scenario {good} -e nonsense",
+          "connect/endpoints", "<protocol>/<address>"),
+    _flag("view-both", "`view RUN_DIR --run r`", "view {tmp} --run r --scenario {good}", "--run", "not both"),
 )
 
 DIVERGED = ("`initial.x` holding 1e308 (was `complete` with infinite metrics): the run ends `diverged`, "
