@@ -20,7 +20,7 @@ import pytest
 
 from lftrack.agents.runtime.telemetry import read_records
 
-pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(300)]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, pytest.mark.timeout(540)]
 
 CHROMIUM, DRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 ROWS = """const doc = window.Bokeh && Bokeh.documents[0];
@@ -60,14 +60,16 @@ def browser() -> Iterator[Any]:
 def wait_for(condition: Any, what: str, proc: subprocess.Popen[str], limit: float = 180.0) -> Any:
     """Poll ``condition()`` until it is truthy; fail (with the run's output) if the run ends or ``limit`` passes.
 
-    A script that times out in a browser starved of CPU counts as "not yet"."""
+    A script that times out in a browser starved of CPU, or a driver that does not answer within its HTTP timeout
+    (120 s: seen under stress-ng), counts as "not yet"."""
     from selenium.common.exceptions import TimeoutException
+    from urllib3.exceptions import ReadTimeoutError
 
     deadline = time.monotonic() + limit
     while time.monotonic() < deadline:
         try:
             value = condition()
-        except TimeoutException:
+        except (TimeoutException, ReadTimeoutError):
             value = None
         if value:
             return value

@@ -351,8 +351,7 @@ def test_oversize_payloads(tmp_path: Path, reference: dict[str, float]) -> None:
 FLOODER = r"""
 import json, os, sys, time
 import zenoh
-os.nice(19)  # on a network the attacker's CPU is its own machine's; here it must not be what is measured
-endpoints, key, payloads = json.loads(sys.argv[1]), sys.argv[2], [bytes.fromhex(p) for p in sys.stdin.read().split()]
+endpoints, key = json.loads(sys.argv[1]), sys.argv[2]
 config = zenoh.Config()
 for k, v in (("connect/endpoints", json.dumps(endpoints)), ("listen/endpoints", "[]"),
              ("scouting/multicast/enabled", "false")):
@@ -362,6 +361,8 @@ publisher = session.declare_publisher(key, congestion_control=zenoh.CongestionCo
 deadline = time.monotonic() + 60.0  # until f1's subscription is known here (a loaded machine routes late)
 while not publisher.matching_status and time.monotonic() < deadline:
     time.sleep(0.05)
+print("matched" if publisher.matching_status else "unmatched", flush=True)
+payloads = [bytes.fromhex(p) for p in sys.stdin.read().split()]  # sent once the run reaches the attack
 started = time.monotonic()
 for payload in payloads:  # bounded: the loop ends by itself
     publisher.put(payload)
@@ -372,31 +373,43 @@ session.close()
 
 
 def test_a_flood_of_20000_messages(tmp_path: Path, reference: dict[str, float]) -> None:
-    """20 000 forged leader messages to f1, as fast as a separate attacker process (at nice 19) can put them.
+    """20 000 forged leader messages to f1, as fast as a separate attacker process can put them.
 
     Each is refused ('future') or, when f1 falls behind, dropped unread from its bounded queue ('overflowed');
     f1 keeps ticking to the end. Counts are asserted, tracking is printed: on this 2-core machine the flood's CPU
     (zenoh's receive threads and the Python callback, ~20 us a message at f1, plus the attacker's own puts) makes
     every agent miss ticks for about a second, the adaptive gains jump, and the tail error rose 2-4x in measured
     runs (a flood on a key nobody subscribes to, pure attacker CPU, already 2.6x). No check inside an agent can
-    give back CPU time; Zenoh's TLS and access control (secure mode) keep the attacker from connecting at all."""
+    give back CPU time; Zenoh's TLS and access control (secure mode) keep the attacker from connecting at all.
+    The attacker starts with the run and floods from its stdin at t = 23 s: started at the attack and at nice 19
+    (as it was), on a busy machine it got no CPU before the run had ended, and none of its messages was counted."""
     flood = 20_000
     out = tmp_path / "run"
     live = LiveRun(out).start()
+    flooder = None
     try:
         endpoints = live.endpoints()
         with Attacker(list(endpoints.values())) as a:
             run = a.data_run()
+            # started now, so that its start-up (imports, session, f1's subscription routed to it) is over when
+            # the run reaches the attack; the payloads follow on its stdin
+            flooder = subprocess.Popen([sys.executable, "-c", FLOODER, json.dumps([endpoints["f1"]]),
+                                        keys.data_key(run, "leader", "f1")], stdin=subprocess.PIPE,
+                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            assert flooder.stdout is not None and flooder.stdout.readline().strip() == "matched"
             start = a.wait_sim(ATTACK_AT - 1.0)
             payloads = [leader_payload(run, 10**9 + k, start + 100.0 + k, x0=50.0).hex() for k in range(flood)]
-            done = subprocess.run([sys.executable, "-c", FLOODER, json.dumps([endpoints["f1"]]),
-                                   keys.data_key(run, "leader", "f1")], input=" ".join(payloads), text=True,
-                                  capture_output=True, timeout=120, check=True)
-            took = float(done.stdout.split()[-1])
+            stdout, stderr = flooder.communicate(" ".join(payloads), timeout=120)
+            assert flooder.returncode == 0, stderr
+            took = float(stdout.split()[-1])
             window = (start, a.sim_now() + 3.0)
+            assert window[1] - 3.0 < DURATION, f"the flood ended after the run (t = {window[1] - 3.0:g})"
         metrics = live.wait()
     finally:
         live.kill()
+        if flooder is not None and flooder.poll() is None:
+            flooder.kill()
+            flooder.communicate()
     f1 = metrics["network"]["agents"]["f1"]
     refused, dropped = f1["rejected"].get("future", 0), f1["overflowed"]
     assert set(f1["rejected"]) <= {"future"}  # refused for its stamps, or dropped unread: a starved f1 may refuse none
