@@ -238,9 +238,10 @@ class StreamAssembler:
 
 
 async def fill_holes(assembler: StreamAssembler, fetch: Callable[..., Any], key: str, *,
-                     timeout: float = 5.0, max_queries: int = 10_000) -> None:
+                     timeout: float = 5.0, max_queries: int = 10_000, final: bool = True) -> None:
     """Ask the agent's queryable (``fetch(key, parameters, timeout)`` -> payloads) for what ``assembler`` lacks:
-    every hole, then — while the size is unknown (no end chunk came) — what lies past the last byte seen."""
+    every hole, then — while the size is unknown (no end chunk came) — what lies past the last byte seen.
+    ``final``: the run is over, so a reply's size is the file's for good (``False`` while it goes on)."""
     for _ in range(max_queries):
         holes = assembler.holes()
         if assembler.size is None:
@@ -263,7 +264,8 @@ async def fill_holes(assembler: StreamAssembler, fetch: Callable[..., Any], key:
         before = assembler.stats.bytes
         assembler.add(chunk)
         assembler.stats.fetched_bytes += assembler.stats.bytes - before
-        if chunk.size is not None and assembler.size is None and chunk.offset + len(chunk.data) >= chunk.size:
+        if (final and chunk.size is not None and assembler.size is None
+                and chunk.offset + len(chunk.data) >= chunk.size):
             assembler.size = chunk.size  # the agent's file ends here (as far as it has written)
         if not chunk.data:
             break  # asked past the end of what the agent has: nothing more to get

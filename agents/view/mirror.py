@@ -67,9 +67,7 @@ class RunMirror:
         async def one(agent: str, assembler: Any) -> None:
             if assembler.holes() or not assembler.stats.ended:
                 await fill_holes(assembler, fetch, keys.files_key(self.run, agent), timeout=FILL_TIMEOUT_S,
-                                 max_queries=FILL_QUERIES)
-                if not assembler.stats.ended:
-                    assembler.size = None  # the reply's size was the file's so far: the run may go on
+                                 max_queries=FILL_QUERIES, final=False)  # the run may go on
 
         await asyncio.gather(*(one(a, s) for a, s in self.streams.assemblers.items()))
 
