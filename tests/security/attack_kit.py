@@ -115,6 +115,7 @@ class Attacker:
                                ("connect/retry", "{period_init_ms: 100, period_max_ms: 500}")):
                 config.insert_json5(key, value)
         config.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
+        self.endpoints = list(endpoints)
         self.session = zenoh.open(config)
         self.seen: list[tuple[str, bytes]] = []
         self._lock = threading.Lock()
@@ -162,6 +163,19 @@ class Attacker:
     def put(self, key: str, payload: bytes) -> None:
         """A reliable put (congestion control BLOCK): on loopback every one arrives, so counts are exact."""
         self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def delivered(self, timeout: float = 60.0) -> int:
+        """Block until every agent has answered a query sent after the attack's puts; the number that answered.
+
+        A reply means the agent's session received every earlier put (one connection to each agent, first in,
+        first out at one priority): its subscriber callbacks have queued them for the agent's loop. It asks each
+        agent's telemetry file queryable for no bytes (``from=0;to=0``)."""
+        expected = len(self.endpoints)
+        replies = self.session.get("lftrack/*/control/files/*?from=0;to=0", target=zenoh.QueryTarget.ALL,
+                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
+        answered = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+        assert len(answered) >= expected, f"only {sorted(answered)} of {expected} agents answered in {timeout} s"
+        return len(answered)
 
     def close(self, linger: float = 2.0) -> None:
         """Close after ``linger`` s: a put returns once queued, and closing drops what is still queued."""

@@ -116,8 +116,9 @@ def attacked(out: Path, attack: Callable[[Attacker, str], Any], *, at: float = A
             start = attacker.wait_sim(at)
             result = attack(attacker, data_run)
             window = (start, attacker.sim_now() + 3.0)
+            attacker.delivered()  # every put is at its agent: counts below are exact
         finally:
-            attacker.close()
+            attacker.close(linger=0.0)
         metrics = live.wait()
     finally:
         live.kill()
@@ -179,6 +180,14 @@ def assert_only(metrics: dict[str, Any], link: str, expected: dict[str, int]) ->
     assert set(got) == set(expected) and all(expected[r] - slack <= got[r] <= expected[r] for r in expected), sec
     for agent, stats in metrics["network"]["agents"].items():
         assert stats["rejected"] == (got if agent == dst else {}), agent
+
+
+def assert_only_refused(metrics: dict[str, Any], dst: str, expected: dict[str, int]) -> None:
+    """``dst`` refused ``expected`` (reason: count), exactly unless its queue dropped samples unread."""
+    stats = metrics["network"]["agents"][dst]
+    got, slack = stats["rejected"], stats["overflowed"]
+    assert set(got) == set(expected), (dst, got, expected)
+    assert all(expected[r] - slack <= got[r] <= expected[r] for r in expected), (dst, got, expected, slack)
 
 
 def assert_no_forged_value_used(out: Path, metrics: dict[str, Any], dst: str) -> None:
@@ -304,9 +313,10 @@ def test_replay_from_a_previous_run_with_the_same_explicit_id(tmp_path: Path, re
 
     def check(out: Path, metrics: dict[str, Any], counts: dict[str, int]) -> None:
         for dst, n in counts.items():
-            assert metrics["network"]["agents"][dst]["rejected"] == {"key_mismatch": n}, dst
+            assert_only_refused(metrics, dst, {"key_mismatch": n})
             assert_no_forged_value_used(out, metrics, dst)
-        assert metrics["security"]["rejected_total"] == sum(counts.values())
+        others = {a: s["rejected"] for a, s in metrics["network"]["agents"].items() if a not in counts}
+        assert set(metrics["security"]["rejected"]) == {"key_mismatch"} and not any(others.values()), others
 
     probe(tmp_path / "b", replay, check, reference, "replay, same run id", run=run_id)
 
