@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,10 @@ __all__ = ["HEALTH_COLOURS", "build_document"]
 HEALTH_COLOURS = {"ok": "#2ca02c", "late": "#ff7f0e", "stale": "#d62728", "none": "#9e9e9e"}
 ROLLOVER = 20_000  # rows kept per data source in the browser
 EVENT_ROWS = 500
-POLL_MS = 500
+POLL_MS = 500  # between polls, at least
+BUSY_GAP = 2.0  # and at least this many times the last poll's duration: a loaded machine, where a poll of a
+# busy run's telemetry takes longer than POLL_MS, must leave the server's loop free to serve the page (its
+# scripts, the document): with a fixed period it served nothing else and a browser waited minutes for the page
 
 
 def _palette(n: int) -> list[str]:
@@ -143,8 +147,13 @@ def _build(doc: Document, run_dir: Path, source: ViewSource) -> None:
         header.text = (f"<b>lftrack view</b> of <code>{run_dir}</code> ({_status(run_dir)}): "
                        f"t = {t:.2f} s, {len(source.live.events)} events")
 
-    poll()
-    doc.add_periodic_callback(poll, POLL_MS)
+    def tick() -> None:
+        started = time.perf_counter()
+        poll()
+        busy = time.perf_counter() - started
+        doc.add_timeout_callback(tick, max(POLL_MS, round(BUSY_GAP * 1e3 * busy)))
+
+    tick()
 
 
 def _event_rows(events: list[dict[str, Any]]) -> dict[str, list[Any]]:

@@ -101,3 +101,23 @@ def test_a_simulate_directory_is_played_from_its_time_series(tmp_path: Path) -> 
 
 def test_link_health_is_judged_in_sender_periods() -> None:
     assert [link_health(a, 0.01) for a in (None, math.nan, 0.02, 0.1, 0.5)] == ["none", "none", "ok", "late", "stale"]
+
+
+def test_the_view_waits_between_polls_in_proportion_to_how_long_one_took(virtual_dir: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A poll that takes long (a loaded machine, a busy run) pushes the next one out to BUSY_GAP times its
+    duration, so the server's loop stays free to serve the page; a quick one comes back after POLL_MS."""
+    from bokeh.document import Document
+
+    from lftrack.agents.view import app
+
+    clock = iter([0.0, 0.01, 100.0, 103.0])  # a first poll of 10 ms, a second of 3 s
+    monkeypatch.setattr(app.time, "perf_counter", lambda: next(clock))
+    doc = Document()
+    app.build_document(doc, virtual_dir)
+    (first,) = doc.session_callbacks
+    assert first.timeout == app.POLL_MS
+    doc.remove_timeout_callback(first)
+    first.callback()  # what the server would run after the timeout: the second poll
+    (second,) = doc.session_callbacks
+    assert second.timeout == round(app.BUSY_GAP * 3000) > app.POLL_MS

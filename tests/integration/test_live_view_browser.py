@@ -65,13 +65,15 @@ def wait_for(condition: Any, what: str, proc: subprocess.Popen[str], limit: floa
     from selenium.common.exceptions import TimeoutException
     from urllib3.exceptions import ReadTimeoutError
 
-    deadline = time.monotonic() + limit
+    start = time.monotonic()
+    deadline = start + limit
     while time.monotonic() < deadline:
         try:
             value = condition()
         except (TimeoutException, ReadTimeoutError):
             value = None
         if value:
+            print(f"{what}: after {time.monotonic() - start:.1f} s")
             return value
         if proc.poll() is not None:
             pytest.fail(f"the run ended before {what}: {proc.communicate()}")
