@@ -158,6 +158,7 @@ class StreamAssembler:
         self._ends: list[int] = []
         self.size: int | None = None  # known once the end chunk (or a reply) said so
         self.stats = StreamStatistics(refused=Counter())
+        self._rewritten: int | None = None  # the lowest offset a restarted writer rewrote from, until taken
 
     def on_payload(self, payload: bytes) -> None:
         try:
@@ -199,8 +200,16 @@ class StreamAssembler:
             start, end = min(start, self._starts[lo]), max(end, self._ends[hi - 1])
         self._starts[lo:hi], self._ends[lo:hi] = [start], [end]
 
+    def take_rewritten(self) -> int | None:
+        """The lowest offset a restarted writer rewrote from since the last call (``None``: no rewrite): bytes
+        read from the copy at or after it before are not the file's any more."""
+        offset, self._rewritten = self._rewritten, None
+        return offset
+
     def _clip(self, offset: int) -> None:
         """Forget everything at or after ``offset`` (a restarted writer rewrites from there)."""
+        if self._ends and self._ends[-1] > offset:
+            self._rewritten = offset if self._rewritten is None else min(self._rewritten, offset)
         k = bisect.bisect_left(self._ends, offset + 1)
         del self._starts[k + 1:], self._ends[k + 1:]
         if k < len(self._starts):

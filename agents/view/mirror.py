@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -50,10 +51,16 @@ class RunMirror:
         assert self.streams is not None
         total = 0
         for agent, assembler in self.streams.assemblers.items():
+            path = self.folder / "agents" / f"{agent}.telemetry"
             top, done = assembler.prefix(), self.copied[agent]
+            cut = assembler.take_rewritten()
+            if cut is not None and cut < done:  # a restarted agent rewrote its file from there (its torn tail)
+                os.truncate(path, cut)  # as the agent did: the view's tail sees the file shrink ...
+                self.copied[agent] = cut
+                continue  # ... before the new bytes come, in the next copy
             if top <= done:
-                continue  # (a writer that restarted from an earlier offset is not followed back)
-            with open(self.folder / "agents" / f"{agent}.telemetry", "ab") as f:
+                continue
+            with open(path, "ab") as f:
                 f.write(assembler.read(done, top))
             self.copied[agent] = top
             total += top - done

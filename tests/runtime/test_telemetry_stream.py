@@ -119,3 +119,41 @@ def test_the_file_server_bounds_what_it_answers(tmp_path: Path) -> None:
     assert answer("from=x") is None and answer("from=5;to=1") is None and answer("from=-3") is None
     assert decode_chunk(answer("from=2000000")).data == b""  # past the end: empty, with the size
     assert file_server(tmp_path / "missing")("from=0") is None
+
+
+def test_the_views_mirror_follows_a_restarted_writer_back(tmp_path: Path) -> None:
+    """``lftrack view --run``'s mirror copied a crashed life's torn tail; the restarted agent rewrites from before
+    it: the mirror cuts its copy there too (the view's tail sees it shrink), then appends the new life, so the
+    view reads every record of both lives and nothing it cannot decode."""
+    from types import SimpleNamespace
+
+    from lftrack import scenarios
+    from lftrack.agents.runtime.live import TelemetryTail
+    from lftrack.agents.view.mirror import RunMirror
+
+    path, sent = tmp_path / "agent.telemetry", []
+    _write(path, 500, sent)
+    with open(path, "ab") as f:
+        torn = msgpack.packb({"k": "tick", "t": 99.0, "v": {"x": [1.0]}})[:9]
+        f.write(torn)
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn)))
+    first_life = len(sent)
+    _write(path, 300, sent, seed=2)
+
+    mirror = RunMirror(scenarios.load("paper-first-order"), "r1", tmp_path / "view")
+    assembler = StreamAssembler(tmp_path / "stream.telemetry")
+    mirror.streams = SimpleNamespace(assemblers={"f1": assembler})  # type: ignore[assignment]
+    tail = TelemetryTail(tmp_path / "view" / "agents" / "f1.telemetry")
+    records = []
+    for payload in sent[:first_life]:
+        assembler.on_payload(payload)
+    mirror.copy_new()
+    records += tail.poll()  # the torn record stays buffered in the tail, incomplete
+    for payload in sent[first_life:]:
+        assembler.on_payload(payload)
+    for _ in range(2):  # the cut, then the new life
+        mirror.copy_new()
+        records += tail.poll()
+    assembler.close()
+    assert (tmp_path / "view" / "agents" / "f1.telemetry").read_bytes() == path.read_bytes()
+    assert tail.refused == 0 and len(records) == 800
