@@ -81,13 +81,13 @@ def test_zenoh_config_is_read_from_the_environment_unless_c_is_given(monkeypatch
     (tmp_path / "mine.json5").write_text("{}\n")  # -c must name an existing file
     base = ["agent", "--scenario", "paper-first-order", "--id", "f1"]
     monkeypatch.delenv("ZENOH_CONFIG", raising=False)
-    assert cli._zenoh_options(cli.build_parser().parse_args(base)).config_file is None
+    assert cli.zenoh_options(cli.build_parser().parse_args(base)).config_file is None
     monkeypatch.setenv("ZENOH_CONFIG", "/etc/zenoh/peer.json5")
-    assert cli._zenoh_options(cli.build_parser().parse_args(base)).config_file == "/etc/zenoh/peer.json5"
+    assert cli.zenoh_options(cli.build_parser().parse_args(base)).config_file == "/etc/zenoh/peer.json5"
     given = cli.build_parser().parse_args([*base, "-c", "mine.json5"])
-    assert cli._zenoh_options(given).config_file == "mine.json5"
+    assert cli.zenoh_options(given).config_file == "mine.json5"
     collect = cli.build_parser().parse_args(["collect", "--scenario", "paper-first-order"])
-    assert cli._zenoh_options(collect).config_file == "/etc/zenoh/peer.json5"
+    assert cli.zenoh_options(collect).config_file == "/etc/zenoh/peer.json5"
 
 
 def test_the_progress_bar_shows_an_eta() -> None:

@@ -21,7 +21,8 @@ import yaml
 from compose_testkit import REPO, Stack, unavailable
 
 from lftrack import scenarios
-from lftrack.agents.cli import _run_id, _zenoh_options, build_parser, main
+from lftrack.agents.cli import build_parser, main
+from lftrack.agents.cli_network import run_id_of, zenoh_options
 from lftrack.agents.compose import CERTS, compose_file
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.secure import COORDINATOR, SecureError, write_certs
@@ -85,10 +86,10 @@ def test_each_service_builds_its_tls_and_access_control_from_its_own_files(tmp_p
         folder = _service_folder(certs, spec, tmp_path / "seen" / service)
         args = parser.parse_args([command, *[folder.as_posix() if a == CERTS else _defaults(a)
                                              for a in spec["command"]]])
-        run = _run_id(args, command)
+        run = run_id_of(args, command)
         assert run == "stack-demo"  # from run.json: certificates and run id cannot disagree
         ident = COORDINATOR if service == "collector" else args.id
-        options = _zenoh_options(args, ident, run)
+        options = zenoh_options(args, ident, run)
         options.build_config()  # zenoh takes the TLS section and the ACL
         tls = [c for c in options.cfg if c.startswith("transport/link/tls:")]
         assert len(tls) == 1 and f"{ident}.key" in tls[0] and '"enable_mtls": true' in tls[0]
@@ -97,7 +98,7 @@ def test_each_service_builds_its_tls_and_access_control_from_its_own_files(tmp_p
                                                        f"{ident}.key"}
         assert not others, (service, others)  # nobody else's key inside the container
         with pytest.raises(SecureError, match="missing"):  # and it is needed: another id cannot use this folder
-            _zenoh_options(args, "f2" if ident != "f2" else "f3", run)
+            zenoh_options(args, "f2" if ident != "f2" else "f3", run)
 
 
 def test_docker_compose_accepts_the_secure_file() -> None:
