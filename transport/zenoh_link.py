@@ -44,6 +44,7 @@ from collections.abc import Callable, Mapping
 from contextlib import suppress
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
@@ -62,6 +63,7 @@ __all__ = [
     "TUNED_CONFIG",
     "ZenohOptions",
     "ZenohTransport",
+    "free_port",
     "free_tcp_endpoint",
 ]
 
@@ -151,13 +153,52 @@ class ZenohOptions:
         return config
 
 
-def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
-    """Return ``"tcp/<host>:<port>"`` for a port free right now (it may be taken later)."""
+LISTEN_PORTS = (10_000, 32_767)  # where free_port looks first: below Linux's default ephemeral range
+_handed_out: set[int] = set()  # ports this process gave out: not given twice
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    """The kernel's range for ``bind(0)`` and the source ports of outgoing connections."""
+    try:
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    except (OSError, ValueError):
+        return 32_768, 60_999
+    return low, high
+
+
+def free_port(host: str = "127.0.0.1", *, tries: int = 200) -> int:
+    """A TCP port on ``host`` nobody listens on right now, for a process that will listen on it later.
+
+    Picked at random outside the kernel's ephemeral range: a port from ``bind(0)`` is from the range the kernel
+    also takes the source port of every outgoing connection from, so on a busy loopback (a Zenoh mesh dials
+    dozens of connections) one of them can take it before its listener binds it (seen: an agent that died
+    with "Address already in use" before its run). Never the same port twice in one process. Falls back to
+    ``bind(0)`` when no port outside the range is free."""
+    import random
+
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        port = sock.getsockname()[1]
-    return f"tcp/[{host}]:{port}" if family == socket.AF_INET6 else f"tcp/{host}:{port}"
+    low, high = _ephemeral_range()
+    outside = [r for r in ((LISTEN_PORTS[0], min(LISTEN_PORTS[1], low - 1)),
+                           (max(LISTEN_PORTS[0], high + 1), 65_535)) if r[1] > r[0]]
+    candidates = [random.randint(*random.choice(outside)) for _ in range(tries)] if outside else []
+    for port in [*candidates, 0]:
+        if port in _handed_out:
+            continue
+        with socket.socket(family, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind((host, port))
+            except OSError:
+                continue
+            port = sock.getsockname()[1]
+        _handed_out.add(port)
+        return port
+    raise OSError(f"no free TCP port on {host}")
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``"tcp/<host>:<port>"`` for a :func:`free_port` (free right now; see there why it stays free)."""
+    port = free_port(host)
+    return f"tcp/[{host}]:{port}" if ":" in host else f"tcp/{host}:{port}"
 
 
 class _Resources:

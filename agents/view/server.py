@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import threading
 from collections.abc import Awaitable, Callable
 from functools import partial
@@ -19,9 +18,9 @@ __all__ = ["ViewServer", "free_port", "serve", "start_in_thread"]
 
 
 def free_port(address: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((address, 0))
-        return int(s.getsockname()[1])
+    from lftrack.transport.zenoh_link import free_port as free  # outside the ephemeral range: see there
+
+    return free(address)
 
 
 class ViewServer:

@@ -208,3 +208,19 @@ def test_only_zenoh_link_imports_zenoh() -> None:
             if any(name == "zenoh" or name.startswith("zenoh.") for name in names):
                 importers.append(path.name)
     assert set(importers) == {"zenoh_link.py"}
+
+
+def test_free_ports_are_outside_the_ephemeral_range_and_never_repeat(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An agent's listen port comes from free_port: a port from bind(0) was taken by an outgoing connection's
+    source port before the agent could bind it ("Address already in use", the agent died before its run)."""
+    from lftrack.transport import zenoh_link
+
+    low, high = zenoh_link._ephemeral_range()
+    ports = [zenoh_link.free_port() for _ in range(300)]
+    assert len(set(ports)) == len(ports)
+    assert all(not low <= p <= high for p in ports), (low, high)
+    with socket.socket() as sock:  # still free: nobody took it while it was chosen
+        sock.bind(("127.0.0.1", ports[-1]))
+    assert zenoh_link.free_tcp_endpoint().startswith("tcp/127.0.0.1:")
+    monkeypatch.setattr(zenoh_link, "_ephemeral_range", lambda: (1024, 65_535))  # nothing outside: bind(0)
+    assert zenoh_link.free_port() not in ports
