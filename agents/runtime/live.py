@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import os
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -37,36 +38,51 @@ class TelemetryTail:
         if from_end and self.path.exists():
             self.offset = self.path.stat().st_size
         self.refused = 0  # polls that found bytes that are not telemetry (the tail then stops)
-        self._unpacker = self._new_unpacker()
+        self._restart(self.offset)
 
-    @staticmethod
-    def _new_unpacker() -> msgpack.Unpacker:
-        return msgpack.Unpacker(raw=False, strict_map_key=False, max_buffer_size=MAX_RECORD_BYTES + (1 << 20))
+    def _restart(self, offset: int) -> None:
+        self.offset = self._records_end = offset  # _records_end: the end of the last complete record read
+        self._partial = b""  # the bytes read after it: the start of a record the writer has not finished
+        self._used = 0  # bytes of whole records the unpacker has returned
+        self._unpacker = msgpack.Unpacker(raw=False, strict_map_key=False,
+                                          max_buffer_size=MAX_RECORD_BYTES + (1 << 20))
 
     def poll(self) -> list[dict[str, Any]]:
-        """The records completed since the last poll (``[]`` if the file is missing or has not grown)."""
+        """The records completed since the last poll (``[]`` if the file is missing or has not grown).
+
+        A writer that restarts (an agent's new life) cuts its torn last record and appends from there: the tail
+        then reads again from the end of its last complete record, whether it saw the file shrink or only
+        different bytes where the torn record was."""
         if self.refused:
             return []
         try:
-            size = self.path.stat().st_size
-            if size < self.offset:  # truncated (a restarted agent dropped a partial record): drop what we buffered
-                self.offset, self._unpacker = size, self._new_unpacker()
-                return []
-            if size == self.offset:
-                return []
             with open(self.path, "rb") as fh:
-                fh.seek(self.offset)
-                data = fh.read(min(size - self.offset, self.max_bytes))
+                size = os.fstat(fh.fileno()).st_size
+                if size < self.offset or (self._partial and os.pread(fh.fileno(), len(self._partial),
+                                                                      self._records_end) != self._partial):
+                    self._restart(self._records_end if self._records_end <= size else size)
+                if size == self.offset:
+                    return []
+                data = os.pread(fh.fileno(), min(size - self.offset, self.max_bytes), self.offset)
         except OSError:
             return []
         self.offset += len(data)
         out: list[dict[str, Any]] = []
+        start, used = self._records_end - self._used, self._used  # the file offset the unpacker started at
         try:
             self._unpacker.feed(data)
-            out += [rec for rec in self._unpacker if isinstance(rec, dict)]
+            for rec in self._unpacker:
+                used = self._unpacker.tell()  # after a whole record (past an unfinished one it is not)
+                if isinstance(rec, dict):
+                    out.append(rec)
         except (msgpack.BufferFull, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError,
                 TypeError):
             self.refused += 1
+            return out
+        self._used, self._records_end = used, start + used
+        waiting = self.offset - self._records_end  # bytes of an unfinished record, the end of what was read
+        self._partial = b"" if not waiting else data[-waiting:] if waiting <= len(data) \
+            else (self._partial + data)[-waiting:]
         return out
 
 

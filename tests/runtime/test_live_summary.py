@@ -69,6 +69,20 @@ def test_the_tail_follows_a_truncated_file_and_stops_at_garbage(tmp_path: Path) 
     assert TelemetryTail(path, from_end=True).poll() == []
 
 
+def test_the_tail_follows_a_restarted_writer_that_appended_past_its_old_end(tmp_path: Path) -> None:
+    """The restarted writer cut the torn record and wrote more than its length before the tail looked again: the
+    file never looked shorter, only different where the torn record was. The tail reads on from the end of its
+    last complete record (before: from its old end, in the middle of a record, and stopped there as garbage)."""
+    path = tmp_path / "f1.telemetry"
+    first, torn = pack(tick(0.0, 1.0)), pack(tick(0.1, 2.0))[:14]  # past the bytes all ticks begin with
+    path.write_bytes(first + torn)
+    tail = TelemetryTail(path)
+    assert [r["t"] for r in tail.poll()] == [0.0]
+    path.write_bytes(first + b"".join(pack(tick(1.0 + k, 3.0)) for k in range(3)))  # the new life
+    assert [r["t"] for r in tail.poll()] == [1.0, 2.0, 3.0] and tail.refused == 0
+    assert tail.offset == path.stat().st_size
+
+
 def test_live_run_counts_ticks_on_time_ages_and_the_tracking_error() -> None:
     run = LiveRun(["leader", "f1"], rates={"leader": 10.0, "f1": 10.0}, speed=1.0)  # period 0.1 s: on time <= 0.05
     run.update("leader", [tick(t, 2.0 * t, key="x0") for t in (0.0, 0.1, 0.2)])
