@@ -3,9 +3,10 @@
 :class:`TelemetryTail` reads only the bytes added since the last poll (at most ``max_bytes`` per poll) and
 yields the complete records; a record cut by the writer's buffer waits for its end, a restarted agent (which
 cuts its crashed life's torn last record and appends from there) is followed from the end of the last whole
-record, bytes that are not msgpack stop the tail and are counted. :class:`LiveRun` folds the records into per-agent figures: ticks,
-ticks on time, the message age per sender, the last tracking error, the last event. The live terminal
-summary (:mod:`~lftrack.agents.runtime.summary`) and the live view (:mod:`lftrack.agents.view`) read it.
+record, bytes that are not msgpack stop the tail and are counted. :class:`LiveRun` folds the records into
+per-agent figures: ticks, ticks on time, the message age per sender, the last tracking error, the last event.
+The live terminal summary (:mod:`~lftrack.agents.runtime.summary`) and the live view
+(:mod:`lftrack.agents.view`) read it.
 """
 
 from __future__ import annotations

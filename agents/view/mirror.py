@@ -55,9 +55,8 @@ class RunMirror:
             top, done = assembler.prefix(), self.copied[agent]
             cut = assembler.take_rewritten()
             if cut is not None and cut < done:  # a restarted agent rewrote its file from there (its torn tail)
-                os.truncate(path, cut)  # as the agent did: the view's tail sees the file shrink ...
-                self.copied[agent] = cut
-                continue  # ... before the new bytes come, in the next copy
+                os.truncate(path, cut)  # as the agent did (the view's tail reads on from its last whole record)
+                self.copied[agent] = done = cut
             if top <= done:
                 continue
             with open(path, "ab") as f:
