@@ -15,7 +15,7 @@ import numpy as np
 
 from lftrack.agents.batch.engine import BatchRuns
 from lftrack.agents.runtime.results import RunAnalysis, analyse_run, ideal_tick
-from lftrack.agents.runtime.telemetry import _resample
+from lftrack.agents.runtime.telemetry import resampler
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import FaultModel
 
@@ -36,14 +36,12 @@ def series_of(scenario: Scenario, runs: BatchRuns, b: int, grid: np.ndarray) -> 
     t = runs.t[runs.rec]
     ts: dict[str, np.ndarray] = {"t": grid}
     for name, y in runs.leader.items():
-        ts[name] = _resample(t, y, grid, hold)
+        ts[name] = resampler(t, grid, hold)(y)
+    upto = {i: runs.rec < runs.died[b, i] for i in range(scenario.graph.n)}  # the ticks follower i recorded
+    by_death = {int(runs.died[b, i]): resampler(t[upto[i]], grid, hold) for i in upto}  # once per set of ticks
     for name in sorted(runs.followers):
         y = runs.followers[name]
-        cols = []
-        for i in range(scenario.graph.n):
-            upto = runs.rec < runs.died[b, i]
-            cols.append(_resample(t[upto], y[upto, b, i], grid, hold))
-        ts[name] = np.stack(cols, axis=1)
+        ts[name] = np.stack([by_death[int(runs.died[b, i])](y[upto[i], b, i]) for i in upto], axis=1)
     return ts
 
 
@@ -129,8 +127,9 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
 
 def analyse_batched(scenario: Scenario, runs: BatchRuns, b: int, model: FaultModel, *, duration: float,
                     grid: np.ndarray, ideal: dict[str, np.ndarray] | None = None,
-                    baseline: dict[str, np.ndarray] | None = None) -> RunAnalysis:
+                    baseline: dict[str, np.ndarray] | None = None,
+                    ideal_stats: dict[str, Any] | None = None) -> RunAnalysis:
     """Run ``b`` analysed exactly as a virtual run is (``kind = "virtual"``)."""
     return analyse_run(scenario, records_of(scenario, runs, b), duration=duration, kind="virtual", ideal=ideal,
                        ts=series_of(scenario, runs, b, grid), faults=model, baseline=baseline,
-                       network=network_of(scenario, runs, b))
+                       network=network_of(scenario, runs, b), ideal_stats=ideal_stats)

@@ -20,7 +20,13 @@ import numpy as np
 from lftrack.agents.batch._analysis import analyse_batched
 from lftrack.agents.batch.engine import leader_track, record_ticks, simulate_batch, ticks_of, unbatchable
 from lftrack.agents.rundir import RunDir, require_fresh_telemetry, scenario_record
-from lftrack.agents.runtime.results import RunAnalysis, baseline_reference, ideal_reference, merge_run
+from lftrack.agents.runtime.results import (
+    RunAnalysis,
+    baseline_reference,
+    ideal_reference,
+    ideal_summary,
+    merge_run,
+)
 from lftrack.scenarios import Scenario, network_spec
 from lftrack.transport.faults import FaultModel
 
@@ -60,6 +66,7 @@ def analyse_runs(scenario: Scenario, models: list[FaultModel], seeds: list[int],
     with np.errstate(all="ignore"):
         ideal = ideal_reference(scenario, duration) if ideal is None else ideal
         baseline = baseline_reference(scenario, duration) if baseline is None else baseline
+        stats = ideal_summary(scenario, ideal)  # the same for every run
         track = leader_track(scenario, ticks_of(scenario, duration))
         size = chunk or chunk_size(scenario, duration)
         out: list[T] = []
@@ -68,7 +75,7 @@ def analyse_runs(scenario: Scenario, models: list[FaultModel], seeds: list[int],
             runs = simulate_batch(scenario, models[part], seeds[part], duration=duration, grid=grid, leader=track)
             for b, model in enumerate(models[part]):
                 analysis = analyse_batched(scenario, runs, b, model, duration=duration, grid=grid, ideal=ideal,
-                                           baseline=baseline)
+                                           baseline=baseline, ideal_stats=stats)
                 counts = {name: int(n[b]) for name, n in runs.faults.items()}
                 out.append(on_run(start + b, analysis, counts))
             if progress is not None:

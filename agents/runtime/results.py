@@ -207,7 +207,8 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
                 ts: Mapping[str, np.ndarray] | None = None, faults: FaultModel | None = None,
                 baseline: Mapping[str, np.ndarray] | None = None,
                 outages: Mapping[str, list[dict[str, Any]]] | None = None,
-                network: Mapping[str, Any] | None = None) -> RunAnalysis:
+                network: Mapping[str, Any] | None = None,
+                ideal_stats: Mapping[str, Any] | None = None) -> RunAnalysis:
     """The one analysis of a distributed run.
 
     Parameters
@@ -223,6 +224,7 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
     baseline : the no-observer baseline (:func:`baseline_reference`); pass one to reuse it across runs.
     outages : per agent, liveliness outages ``{"lost", "back"}`` seen by a coordinator (shaded like crashes).
     network : the network section when the records hold no tick records (the batched engine counts instead).
+    ideal_stats : :func:`ideal_summary` of ``ideal``; pass one with ``ideal`` to reuse it across runs.
 
     Returns
     -------
@@ -244,7 +246,7 @@ def analyse_run(scenario: Scenario, records: Records, *, duration: float, kind: 
     metrics["network"] = (dict(network) if network is not None
                           else network_statistics(records, rates, speed or scenario.runtime.speed))
     metrics["security"] = security_summary(metrics["network"])
-    metrics["ideal"] = ideal_summary(scenario, reference)
+    metrics["ideal"] = dict(ideal_stats) if ideal_stats is not None else ideal_summary(scenario, reference)
     base = baseline if baseline is not None else baseline_reference(scenario, duration)
     metrics["health"] = assess(merged, metrics, meta, baseline=base)
     return RunAnalysis(merged, reference, meta, metrics)

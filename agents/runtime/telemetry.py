@@ -140,18 +140,30 @@ def _series(records: Iterable[Mapping[str, Any]]) -> tuple[np.ndarray, dict[str,
 
 def _resample(t: np.ndarray, y: np.ndarray, grid: np.ndarray, hold: float) -> np.ndarray:
     """Linear interpolation per component; the end values are held for ``hold`` s, NaN beyond."""
-    out = np.full((grid.size, y.shape[1]), np.nan)
+    return resampler(t, grid, hold)(y)
+
+
+def resampler(t: np.ndarray, grid: np.ndarray, hold: float) -> Callable[[np.ndarray], np.ndarray]:
+    """``y -> _resample(t, y, grid, hold)``, with what depends only on ``t`` and ``grid`` done once (the batched
+    engine resamples every signal of every follower of a run on the same ticks)."""
     if t.size == 0:
-        return out
+        return lambda y: np.full((grid.size, y.shape[1]), np.nan)
     order = np.argsort(t, kind="stable")
-    t, y = t[order], y[order]
+    t = t[order]
     inside = (grid >= t[0] - hold) & (grid <= t[-1] + hold)
     if hold > 0 and t.size > 1:  # no interpolation across an outage (crash, partition of telemetry)
         idx = np.clip(np.searchsorted(t, grid), 1, t.size - 1)
         inside &= (t[idx] - t[idx - 1]) <= 5 * hold
-    for k in range(y.shape[1]):
-        out[inside, k] = np.interp(grid[inside], t, y[:, k])
-    return out
+    at = grid[inside]
+
+    def apply(y: np.ndarray) -> np.ndarray:
+        out = np.full((grid.size, y.shape[1]), np.nan)
+        y = y[order]
+        for k in range(y.shape[1]):
+            out[inside, k] = np.interp(at, t, y[:, k])
+        return out
+
+    return apply
 
 
 def merge(records: Mapping[str, list[dict[str, Any]]], followers: list[str], grid: np.ndarray, *,
