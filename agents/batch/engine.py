@@ -120,10 +120,10 @@ def leader_track(scenario: Scenario, t: np.ndarray) -> dict[str, np.ndarray]:
                       period=1.0 / scenario.runtime.rate_of("leader"))
     names = tuple(dict.fromkeys((*alg.leader_fields, "x0", "v0", "u0")))
     out = {q: np.zeros((t.size, scenario.dim)) for q in names}
-    for k, now in enumerate(t):
-        core.tick(float(now))
+    for k, now in enumerate(t.tolist()):
+        last = core.step(now)  # the tick without its messages
         for q in names:
-            out[q][k] = core.last[q]
+            out[q][k] = last[q]
     return out
 
 

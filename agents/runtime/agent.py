@@ -326,6 +326,12 @@ class LeaderCore:
         return False  # the envelope check already refuses every sender (senders is empty)
 
     def tick(self, now: float) -> list[Message]:
+        self.step(now)
+        values = {q: self.last[q] for q in self.fields}
+        return [self._outbox.message(f, now, values) for f in self.targets]
+
+    def step(self, now: float) -> dict[str, np.ndarray]:
+        """The tick without its messages: the plant moved to ``now``, and what it shows there (:attr:`last`)."""
         if self._rate is not None and self._last_tick is not None:
             self._advance(now - self._last_tick, self._last_tick, self._rate)
         self._last_tick = now
@@ -334,8 +340,7 @@ class LeaderCore:
         self.last = self.model.view(self.state, u0, self.model.u0_rate(now) if "du0" in self.fields else None)
         if not math.isfinite(sum(float(v.sum()) for v in self.last.values())):
             raise DivergedError(f"leader: non-finite state at t = {now:g}")
-        values = {q: self.last[q] for q in self.fields}
-        return [self._outbox.message(f, now, values) for f in self.targets]
+        return self.last
 
     def _advance(self, elapsed: float, start: float, rate: State) -> None:
         n, h = substeps(elapsed, self.period)
