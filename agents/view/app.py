@@ -9,6 +9,7 @@ Panels: positions against the leader (x-t for dim 1, x-y for dim 2 and more), ``
 from __future__ import annotations
 
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -23,6 +24,8 @@ from bokeh.plotting import figure
 from lftrack.agents.view.source import ViewSource, load_scenario
 
 __all__ = ["HEALTH_COLOURS", "build_document"]
+
+_log = logging.getLogger("lftrack.view")
 
 HEALTH_COLOURS = {"ok": "#2ca02c", "late": "#ff7f0e", "stale": "#d62728", "none": "#9e9e9e"}
 ROLLOVER = 20_000  # rows kept per data source in the browser
@@ -147,9 +150,18 @@ def _build(doc: Document, run_dir: Path, source: ViewSource) -> None:
         header.text = (f"<b>lftrack view</b> of <code>{run_dir}</code> ({_status(run_dir)}): "
                        f"t = {t:.2f} s, {len(source.live.events)} events")
 
+    failed = [""]  # the last poll failure logged: a failure repeated at every poll is logged once
+
     def tick() -> None:
         started = time.perf_counter()
-        poll()
+        try:
+            poll()
+        except Exception as exc:  # the page keeps updating: the next poll comes as usual
+            if repr(exc) != failed[0]:
+                _log.exception("lftrack view: a poll of %s failed; trying again at the next one", run_dir)
+            failed[0] = repr(exc)
+        else:
+            failed[0] = ""
         busy = time.perf_counter() - started
         doc.add_timeout_callback(tick, max(POLL_MS, round(BUSY_GAP * 1e3 * busy)))
 

@@ -121,3 +121,29 @@ def test_the_view_waits_between_polls_in_proportion_to_how_long_one_took(virtual
     first.callback()  # what the server would run after the timeout: the second poll
     (second,) = doc.session_callbacks
     assert second.timeout == round(app.BUSY_GAP * 3000) > app.POLL_MS
+
+
+def test_a_poll_that_fails_is_logged_once_and_the_next_one_still_comes(virtual_dir: Path,
+                                                                      monkeypatch: pytest.MonkeyPatch,
+                                                                      caplog: pytest.LogCaptureFixture) -> None:
+    """A poll that raises (a file that vanished, a bug) must not stop the page's updates for good."""
+    from bokeh.document import Document
+
+    from lftrack.agents.view import app
+
+    doc = Document()
+    app.build_document(doc, virtual_dir)
+
+    def broken(self: ViewSource) -> None:
+        raise OSError("telemetry vanished")
+
+    monkeypatch.setattr(ViewSource, "poll", broken)
+    for _ in range(3):
+        (pending,) = doc.session_callbacks
+        doc.remove_timeout_callback(pending)
+        with caplog.at_level("ERROR", logger="lftrack.view"):
+            pending.callback()  # raises nothing: logged
+    (after,) = doc.session_callbacks  # and the next poll is scheduled all the same
+    assert after.timeout == app.POLL_MS
+    failures = [r for r in caplog.records if "poll of" in r.getMessage()]
+    assert len(failures) == 1 and "telemetry vanished" in (failures[0].exc_text or "")
