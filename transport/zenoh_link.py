@@ -173,10 +173,15 @@ def free_port(host: str = "127.0.0.1", *, tries: int = 200) -> int:
     also takes the source port of every outgoing connection from, so on a busy loopback (a Zenoh mesh dials
     dozens of connections) one of them can take it before its listener binds it (seen: an agent that died
     with "Address already in use" before its run). Never the same port twice in one process. Falls back to
-    ``bind(0)`` when no port outside the range is free."""
+    ``bind(0)`` when no port outside the range is free. An address this machine does not have (or a name that
+    does not resolve) raises :class:`OSError` saying so, at once."""
+    import errno
     import random
 
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:  # resolved once: a name is not looked up again for every port tried
+        family, _, _, _, address = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
+    except socket.gaierror as exc:
+        raise OSError(f"cannot listen on {host!r}: {exc.strerror or exc}") from exc
     low, high = _ephemeral_range()
     outside = [r for r in ((LISTEN_PORTS[0], min(LISTEN_PORTS[1], low - 1)),
                            (max(LISTEN_PORTS[0], high + 1), 65_535)) if r[1] > r[0]]
@@ -186,9 +191,11 @@ def free_port(host: str = "127.0.0.1", *, tries: int = 200) -> int:
             continue
         with socket.socket(family, socket.SOCK_STREAM) as sock:
             try:
-                sock.bind((host, port))
-            except OSError:
-                continue
+                sock.bind((address[0], port, *address[2:]))
+            except OSError as exc:
+                if exc.errno in (errno.EADDRINUSE, errno.EACCES):
+                    continue  # taken (or reserved): the next one
+                raise OSError(exc.errno, f"cannot listen on {host!r}: {exc.strerror}") from exc
             port = sock.getsockname()[1]
         _handed_out.add(port)
         return port

@@ -222,5 +222,16 @@ def test_free_ports_are_outside_the_ephemeral_range_and_never_repeat(monkeypatch
     with socket.socket() as sock:  # still free: nobody took it while it was chosen
         sock.bind(("127.0.0.1", ports[-1]))
     assert zenoh_link.free_tcp_endpoint().startswith("tcp/127.0.0.1:")
-    monkeypatch.setattr(zenoh_link, "_ephemeral_range", lambda: (1024, 65_535))  # nothing outside: bind(0)
-    assert zenoh_link.free_port() not in ports
+    monkeypatch.setattr(zenoh_link, "_ephemeral_range", lambda: (1024, 65_535))  # nothing outside: bind(0),
+    fallback = zenoh_link.free_port()  # which the kernel takes from its real range
+    assert low <= fallback <= high and fallback not in ports
+
+
+def test_a_free_port_on_an_address_this_machine_lacks_says_so() -> None:
+    """Not "no free TCP port" after 200 binds that could never work. (No unknown host name here: resolving one
+    would ask a DNS server, traffic off this machine.)"""
+    from lftrack.transport import zenoh_link
+
+    with pytest.raises(OSError, match=r"cannot listen on '192\.0\.2\.1'"):  # TEST-NET-1: nobody's address
+        zenoh_link.free_port("192.0.2.1")
+    assert 0 < zenoh_link.free_port("localhost") < 65_536  # a name (from /etc/hosts), resolved once
