@@ -317,8 +317,9 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
         core = cores_for(scenario, data_run, only={opts.agent_id})[opts.agent_id]
         path = opts.out / f"{opts.agent_id}.telemetry"
         chunks = ChunkPublisher(partial(transport.bulk_publish, keys.telemetry_key(opts.run, opts.agent_id)))
-        transport.serve(keys.files_key(opts.run, opts.agent_id), file_server(path))
         with TelemetryWriter(path, on_flush=chunks) as telemetry:
+            transport.serve(keys.files_key(opts.run, opts.agent_id),
+                            file_server(path, lambda: (telemetry.life, telemetry.begins)))
             telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, **start, "run": opts.run,
                              "data_run": data_run, "signed": opts.start_token is not None})
             link: Any = transport
@@ -352,7 +353,7 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
                                  "why": why[0] if why else "stop"})
                 _log.warning("%s: stopped early (%s)", opts.agent_id, why[0] if why else "stop")
                 code = EXIT_STOPPED_EARLY
-        chunks.end(telemetry.offset)
+        chunks.end(telemetry.offset, telemetry.life)
         if opts.linger > 0 and not stop.is_set():
             await _linger(transport, opts, stop)
         return code

@@ -14,6 +14,7 @@ A crash loses at most the unflushed tail; :func:`read_records` ignores a truncat
 
 from __future__ import annotations
 
+import secrets
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
@@ -38,9 +39,10 @@ def rx_record(t: float, payload: bytes) -> dict[str, Any]:
 class TelemetryWriter:
     """Append records to ``path``; flushes when ``flush_every`` wall seconds have passed, and on close.
 
-    ``on_flush(offset, data, fresh)`` (optional) receives every flushed byte range of the file — ``fresh`` on the
-    first one of this writer: nothing at or after ``offset`` is valid but what follows (a restarted agent's
-    writer starts where its crashed run's last complete record ended) — as telemetry over Zenoh sends it.
+    ``on_flush(offset, data, fresh, life)`` (optional) receives every flushed byte range of the file — ``fresh``
+    on the first one of this writer, sent as it opens: nothing at or after ``offset`` is valid but what follows (a
+    restarted agent's writer starts where its crashed run's last complete record ended) — as telemetry over Zenoh
+    sends it. :attr:`life` names this writer (random), :attr:`begins` is the offset its records start at.
     """
 
     def __init__(self, path: Path, *, flush_every: float = 0.5, wall: Callable[[], float] = time.monotonic,
@@ -54,9 +56,11 @@ class TelemetryWriter:
         self._last_flush = wall()
         self.records = 0
         self._on_flush = on_flush
-        self.offset = self._file.tell()  # file offset of the first byte not yet handed to on_flush
+        self.offset = self.begins = self._file.tell()  # offset: the first byte not yet handed to on_flush
+        self.life = secrets.randbits(62)
         self._pending = bytearray()
         self._fresh = True
+        self.flush()  # the fresh mark goes out at once: a copy cuts the crashed life's torn tail now
 
     def write(self, record: Mapping[str, Any]) -> None:
         if self._file is None:
@@ -77,7 +81,7 @@ class TelemetryWriter:
             if self._on_flush is not None and (self._pending or self._fresh):
                 data = bytes(self._pending)
                 self._pending.clear()
-                self._on_flush(self.offset, data, self._fresh)
+                self._on_flush(self.offset, data, self._fresh, self.life)
                 self.offset += len(data)
                 self._fresh = False
 

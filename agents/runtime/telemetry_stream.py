@@ -1,11 +1,16 @@
 """Telemetry over Zenoh: each agent's append-only telemetry file, replicated to the collector by byte range.
 
 The agent's local file stays the crash-safe original (:class:`~lftrack.agents.runtime.telemetry.TelemetryWriter`).
-Every flush also goes out as chunks ``{"o": offset, "d": bytes, "f": fresh}`` on
+Every flush also goes out as chunks ``{"o": offset, "d": bytes, "f": fresh, "g": life}`` on
 :func:`~lftrack.transport.keys.telemetry_key` (bulk QoS: dropped under congestion, never blocking the agent),
 and the agent answers queries for any byte range of its file on :func:`~lftrack.transport.keys.files_key`
-(``from=A;to=B``, replies bounded to :data:`MAX_REPLY_BYTES`, carrying the file's current size). At its end it
-sends ``{"o": size, "d": b"", "e": true}``.
+(``from=A;to=B``, replies bounded to :data:`MAX_REPLY_BYTES`, carrying the file's current size and the writer's
+life and where it began, ``"l"``). At its end it sends ``{"o": size, "d": b"", "e": true}``.
+
+A *life* is one writer of the file (an agent restarted after a crash is a new one: it cuts its torn last record
+and appends from there), named by a random id. A chunk or reply of another life than the one a copy holds says
+where that life began, and the copy forgets what it had from there on, so that no record is spliced from the
+bytes of two lives (a torn record of the old one, the rest from the new).
 
 The collector writes each agent's chunks at their offsets into its own copy of the file
 (:class:`StreamAssembler`), so the copy is byte-identical to the original however chunks were lost, duplicated
@@ -43,6 +48,8 @@ class Chunk(NamedTuple):
     fresh: bool = False  # nothing at or after ``offset`` is valid but what follows (a restarted writer)
     end: bool = False  # the file is complete: its size is ``offset`` (``data`` is empty)
     size: int | None = None  # in a query reply: the file's size when it answered
+    life: int | None = None  # the writer life whose bytes these are (None: not said)
+    begins: int | None = None  # in a query reply: the offset that life began at
 
 
 class ChunkError(ValueError):
@@ -57,6 +64,10 @@ def encode_chunk(chunk: Chunk) -> bytes:
         body["e"] = True
     if chunk.size is not None:
         body["s"] = chunk.size
+    if chunk.life is not None:
+        body["g"] = chunk.life
+    if chunk.begins is not None:
+        body["l"] = chunk.begins
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -69,7 +80,7 @@ def decode_chunk(payload: bytes, *, max_data: int = MAX_REPLY_BYTES) -> Chunk:
                                max_map_len=8)
     except (ValueError, msgpack.ExtraData, msgpack.FormatError, msgpack.StackError) as exc:
         raise ChunkError("undecodable") from exc
-    if not isinstance(body, dict) or set(body) - {"o", "d", "f", "e", "s"}:
+    if not isinstance(body, dict) or set(body) - {"o", "d", "f", "e", "s", "g", "l"}:
         raise ChunkError("malformed")
     offset, data, size = body.get("o"), body.get("d"), body.get("s")
     if type(offset) is not int or not 0 <= offset <= MAX_FILE_BYTES or not isinstance(data, bytes):
@@ -80,7 +91,12 @@ def decode_chunk(payload: bytes, *, max_data: int = MAX_REPLY_BYTES) -> Chunk:
     fresh, end = body.get("f", False), body.get("e", False)
     if type(fresh) is not bool or type(end) is not bool or (end and data):
         raise ChunkError("malformed")
-    return Chunk(offset, data, fresh, end, size)
+    life, begins = body.get("g"), body.get("l")
+    if life is not None and (type(life) is not int or not 0 <= life < 2**63):
+        raise ChunkError("malformed")
+    if begins is not None and (type(begins) is not int or not 0 <= begins <= MAX_FILE_BYTES or life is None):
+        raise ChunkError("malformed")
+    return Chunk(offset, data, fresh, end, size, life, begins)
 
 
 class ChunkPublisher:
@@ -90,13 +106,13 @@ class ChunkPublisher:
         self.publish, self.chunk_bytes = publish, chunk_bytes
         self.chunks = self.failed = 0
 
-    def __call__(self, offset: int, data: bytes, fresh: bool) -> None:
+    def __call__(self, offset: int, data: bytes, fresh: bool, life: int | None = None) -> None:
         pieces = [data[k:k + self.chunk_bytes] for k in range(0, len(data), self.chunk_bytes)] or [b""]
         for k, piece in enumerate(pieces):
-            self._send(Chunk(offset + k * self.chunk_bytes, piece, fresh and k == 0))
+            self._send(Chunk(offset + k * self.chunk_bytes, piece, fresh and k == 0, life=life))
 
-    def end(self, size: int) -> None:
-        self._send(Chunk(size, b"", end=True))
+    def end(self, size: int, life: int | None = None) -> None:
+        self._send(Chunk(size, b"", end=True, life=life))
 
     def _send(self, chunk: Chunk) -> None:
         try:
@@ -107,8 +123,9 @@ class ChunkPublisher:
             _log.debug("telemetry chunk not sent: %s", exc)
 
 
-def file_server(path: Path) -> Callable[[str], bytes | None]:
-    """The answer of an agent's files queryable: ``from=A;to=B`` -> that range of ``path`` (bounded)."""
+def file_server(path: Path, life: Callable[[], tuple[int, int]] | None = None) -> Callable[[str], bytes | None]:
+    """The answer of an agent's files queryable: ``from=A;to=B`` -> that range of ``path`` (bounded), with
+    ``life()``: the writer's life and the offset it began at (:attr:`TelemetryWriter.life`, ``.begins``)."""
 
     def answer(parameters: str) -> bytes | None:
         args = dict(p.partition("=")[::2] for p in parameters.split(";") if p)
@@ -126,7 +143,8 @@ def file_server(path: Path) -> Callable[[str], bytes | None]:
                 data = f.read(max(0, min(stop, size, start + MAX_REPLY_BYTES) - start))
         except OSError:
             return None
-        return encode_chunk(Chunk(start, data, size=size))
+        life_id, begins = life() if life is not None else (None, None)
+        return encode_chunk(Chunk(start, data, size=size, life=life_id, begins=begins))
 
     return answer
 
@@ -159,6 +177,8 @@ class StreamAssembler:
         self.size: int | None = None  # known once the end chunk (or a reply) said so
         self.stats = StreamStatistics(refused=Counter())
         self._rewritten: int | None = None  # the lowest offset a restarted writer rewrote from, until taken
+        self.life: int | None = None  # the writer life whose bytes the copy holds (None: no chunk said yet)
+        self._ended_lives: set[int] = set()
 
     def on_payload(self, payload: bytes) -> None:
         try:
@@ -169,7 +189,10 @@ class StreamAssembler:
         self.add(chunk)
 
     def add(self, chunk: Chunk) -> None:
-        if chunk.fresh:
+        if chunk.life is not None and chunk.life != self.life:
+            if not self._enter(chunk):
+                return
+        elif chunk.fresh and chunk.life is None:  # a writer that does not say its life: fresh is all there is
             self._clip(chunk.offset)
         if chunk.end:
             self.size = chunk.offset
@@ -188,6 +211,23 @@ class StreamAssembler:
         self._cover(start, end)
         self.stats.chunks += 1
         self.stats.bytes += len(chunk.data)
+
+    def _enter(self, chunk: Chunk) -> bool:
+        """A chunk of another life than the copy's: the copy follows it (forgetting what it had from where that
+        life began) if it is the first life seen or says where it began; False: the chunk is dropped."""
+        assert chunk.life is not None
+        if chunk.life in self._ended_lives:
+            self.stats.refused["ended_life"] += 1  # type: ignore[index]  # a late chunk of a crashed writer
+            return False
+        begins = chunk.offset if chunk.fresh else chunk.begins
+        if self.life is not None:
+            if begins is None:  # the new life's first chunk went missing: its replies say where it began
+                self.stats.refused["life_start_unknown"] += 1  # type: ignore[index]
+                return False
+            self._ended_lives.add(self.life)
+            self._clip(begins)
+        self.life = chunk.life
+        return True
 
     def covered(self, start: int, end: int) -> bool:
         k = bisect.bisect_right(self._starts, start) - 1

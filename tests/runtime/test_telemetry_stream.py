@@ -25,19 +25,23 @@ from lftrack.agents.runtime.telemetry_stream import (
 )
 
 
-def _write(path: Path, records: int, sent: list[bytes], *, seed: int = 0, chunk_bytes: int = 700) -> None:
-    """``records`` tick-like records through a writer that streams every flush into ``sent``."""
+def _write(path: Path, records: int, sent: list[bytes], *, seed: int = 0, chunk_bytes: int = 700,
+           end: bool = True) -> tuple[int, int]:
+    """``records`` tick-like records through a writer that streams every flush into ``sent``; returns the writer's
+    ``(life, begins)``."""
     rng = random.Random(seed)
     clock = iter(range(10**9))
     publisher = ChunkPublisher(sent.append, chunk_bytes=chunk_bytes)
     with TelemetryWriter(path, flush_every=3, wall=lambda: float(next(clock)), on_flush=publisher) as writer:
         for k in range(records):
             writer.write({"k": "tick", "t": k * 0.01, "v": {"x": [rng.random()]}, "age": {"f2": 0.01}})
-    publisher.end(writer.offset)
+    if end:
+        publisher.end(writer.offset, writer.life)
+    return writer.life, writer.begins
 
 
-def _serve(path: Path) -> Callable[[str, str, float], Awaitable[list[bytes]]]:
-    answer = file_server(path)
+def _serve(path: Path, life: tuple[int, int] | None = None) -> Callable[[str, str, float], Awaitable[list[bytes]]]:
+    answer = file_server(path, None if life is None else lambda: life)
 
     async def fetch(key: str, parameters: str, timeout: float) -> list[bytes]:
         reply = answer(parameters)
@@ -99,6 +103,9 @@ def test_a_restarted_writer_rewrites_its_torn_tail(tmp_path: Path) -> None:
     (msgpack.packb({"o": 0, "d": b"", "x": 1}), "malformed"),
     (msgpack.packb({"o": 0, "d": b"ab", "e": True}), "malformed"),
     (msgpack.packb({"o": 2**40, "d": b"ab"}), "malformed"),
+    (msgpack.packb({"o": 0, "d": b"", "g": -1}), "malformed"),
+    (msgpack.packb({"o": 0, "d": b"", "g": True}), "malformed"),
+    (msgpack.packb({"o": 0, "d": b"", "l": 5}), "malformed"),  # where a life began, but no life
     (msgpack.packb({"o": 0, "d": b"\0" * (MAX_REPLY_BYTES + 300)}), "oversized"),
     (msgpack.packb({"o": 0, "d": b"\0" * (MAX_REPLY_BYTES + 1)}), "undecodable"),  # past max_bin_len
 ])
@@ -157,3 +164,52 @@ def test_the_views_mirror_follows_a_restarted_writer_back(tmp_path: Path) -> Non
     assembler.close()
     assert (tmp_path / "view" / "agents" / "f1.telemetry").read_bytes() == path.read_bytes()
     assert tail.refused == 0 and len(records) == 800
+
+
+def test_the_views_mirror_never_splices_a_record_from_two_lives(tmp_path: Path) -> None:
+    """The mirror holds a crashed life's torn tail; every chunk of the restarted writer is lost (its fresh mark
+    too), and the mirror's fill asks from the torn end: the reply is the new life's bytes at that offset, and says
+    where that life began, so the mirror cuts there instead of appending them to the torn record."""
+    from types import SimpleNamespace
+
+    from lftrack import scenarios
+    from lftrack.agents.runtime.live import TelemetryTail
+    from lftrack.agents.view.mirror import RunMirror
+
+    path, sent = tmp_path / "agent.telemetry", []
+    old_life, _ = _write(path, 500, sent, end=False)
+    with open(path, "ab") as f:
+        torn = msgpack.packb({"k": "tick", "t": 50.0, "v": {"x": [1.0]}})[:9]
+        f.write(torn)
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=old_life)))
+    new_life = _write(path, 300, [], seed=2)  # every chunk of the new life lost on the way
+
+    mirror = RunMirror(scenarios.load("paper-first-order"), "r1", tmp_path / "view")
+    assembler = StreamAssembler(tmp_path / "stream.telemetry")
+    mirror.streams = SimpleNamespace(assemblers={"f1": assembler})  # type: ignore[assignment]
+    tail = TelemetryTail(tmp_path / "view" / "agents" / "f1.telemetry")
+    for payload in sent:
+        assembler.on_payload(payload)
+    mirror.copy_new()
+    records = tail.poll()
+    assert len(records) == 500
+    for _ in range(3):  # fill rounds, each followed by a copy and a poll of the view's tail
+        asyncio.run(mirror.fill(_serve(path, new_life)))
+        mirror.copy_new()
+        records += tail.poll()
+    assembler.close()
+    assert records == read_records(path) and tail.refused == 0
+    assert (tmp_path / "view" / "agents" / "f1.telemetry").read_bytes() == path.read_bytes()
+
+
+def test_a_late_chunk_of_a_crashed_life_is_refused(tmp_path: Path) -> None:
+    path, first, second = tmp_path / "agent.telemetry", [], []
+    _write(path, 200, first, end=False)
+    life = _write(path, 200, second, seed=3)
+    copy = StreamAssembler(tmp_path / "copy.telemetry")
+    for payload in first[:5] + second + first[5:]:  # the rest of the first life arrives after the second began
+        copy.on_payload(payload)
+    assert copy.stats.refused["ended_life"] == len(first) - 5
+    asyncio.run(fill_holes(copy, _serve(path, life), "files/f1"))  # what they held comes from the file
+    copy.close()
+    assert (tmp_path / "copy.telemetry").read_bytes() == path.read_bytes()
