@@ -174,7 +174,8 @@ class Attacker:
         replies = self.session.get("lftrack/*/control/files/*?from=0;to=0", target=zenoh.QueryTarget.ALL,
                                    consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout)
         answered = {str(r.ok.key_expr) for r in replies if r.ok is not None}
-        assert len(answered) >= expected, f"only {sorted(answered)} of {expected} agents answered in {timeout} s"
+        assert len(answered) >= expected, (f"only {sorted(answered)} of {expected} agents answered the delivery "
+                                           f"query (waited up to {timeout} s; an agent that has ended answers none)")
         return len(answered)
 
     def close(self, linger: float = 2.0) -> None:
