@@ -353,7 +353,7 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
                                  "why": why[0] if why else "stop"})
                 _log.warning("%s: stopped early (%s)", opts.agent_id, why[0] if why else "stop")
                 code = EXIT_STOPPED_EARLY
-        chunks.end(telemetry.offset, telemetry.life)
+        chunks.end(telemetry.offset, (telemetry.life, telemetry.begins))
         if opts.linger > 0 and not stop.is_set():
             await _linger(transport, opts, stop)
         return code

@@ -36,17 +36,30 @@ def rx_record(t: float, payload: bytes) -> dict[str, Any]:
     return {"k": "rx", "t": t, "p": bytes(payload)}
 
 
+_last_life = 0
+
+
+def new_life() -> int:
+    """A writer's life id: wall milliseconds, then 20 random bits (below 2**63 until the year 2248), and larger
+    than the last one made in this process. A restarted writer (seconds later, on the same host) has a larger id
+    than the one that crashed: copies follow the larger."""
+    global _last_life
+    _last_life = max((time.time_ns() // 1_000_000) << 20 | secrets.randbits(20), _last_life + 1)
+    return _last_life
+
+
 class TelemetryWriter:
     """Append records to ``path``; flushes when ``flush_every`` wall seconds have passed, and on close.
 
-    ``on_flush(offset, data, fresh, life)`` (optional) receives every flushed byte range of the file — ``fresh``
-    on the first one of this writer, sent as it opens: nothing at or after ``offset`` is valid but what follows (a
-    restarted agent's writer starts where its crashed run's last complete record ended) — as telemetry over Zenoh
-    sends it. :attr:`life` names this writer (random), :attr:`begins` is the offset its records start at.
+    ``on_flush(offset, data, fresh, (life, begins))`` (optional) receives every flushed byte range of the file —
+    ``fresh`` on the first one of this writer, sent as it opens: nothing at or after ``offset`` is valid but what
+    follows (a restarted agent's writer starts where its crashed run's last complete record ended) — as telemetry
+    over Zenoh sends it. :attr:`life` names this writer (:func:`new_life`: a later writer has a larger one),
+    :attr:`begins` is the offset its records start at.
     """
 
     def __init__(self, path: Path, *, flush_every: float = 0.5, wall: Callable[[], float] = time.monotonic,
-                 on_flush: Callable[[int, bytes, bool], None] | None = None) -> None:
+                 on_flush: Callable[[int, bytes, bool, tuple[int, int]], None] | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         _drop_partial_tail(self.path)  # a restarted agent appends after its crashed run's last full record
@@ -57,7 +70,7 @@ class TelemetryWriter:
         self.records = 0
         self._on_flush = on_flush
         self.offset = self.begins = self._file.tell()  # offset: the first byte not yet handed to on_flush
-        self.life = secrets.randbits(62)
+        self.life = new_life()
         self._pending = bytearray()
         self._fresh = True
         self.flush()  # the fresh mark goes out at once: a copy cuts the crashed life's torn tail now
@@ -81,7 +94,7 @@ class TelemetryWriter:
             if self._on_flush is not None and (self._pending or self._fresh):
                 data = bytes(self._pending)
                 self._pending.clear()
-                self._on_flush(self.offset, data, self._fresh, self.life)
+                self._on_flush(self.offset, data, self._fresh, (self.life, self.begins))
                 self.offset += len(data)
                 self._fresh = False
 

@@ -8,9 +8,11 @@ and the agent answers queries for any byte range of its file on :func:`~lftrack.
 life and where it began, ``"l"``). At its end it sends ``{"o": size, "d": b"", "e": true}``.
 
 A *life* is one writer of the file (an agent restarted after a crash is a new one: it cuts its torn last record
-and appends from there), named by a random id. A chunk or reply of another life than the one a copy holds says
-where that life began, and the copy forgets what it had from there on, so that no record is spliced from the
-bytes of two lives (a torn record of the old one, the rest from the new).
+and appends from there), named by an id that grows from one life to the next
+(:func:`~lftrack.agents.runtime.telemetry.new_life`). Every chunk and reply says its life and where that life
+began (``"g"``, ``"l"``); a copy that meets a later life forgets what it had from where that life began, so that
+no record is spliced from the bytes of two lives (a torn record of the old one, the rest from the new), and
+refuses what comes late from an earlier one.
 
 The collector writes each agent's chunks at their offsets into its own copy of the file
 (:class:`StreamAssembler`), so the copy is byte-identical to the original however chunks were lost, duplicated
@@ -49,7 +51,7 @@ class Chunk(NamedTuple):
     end: bool = False  # the file is complete: its size is ``offset`` (``data`` is empty)
     size: int | None = None  # in a query reply: the file's size when it answered
     life: int | None = None  # the writer life whose bytes these are (None: not said)
-    begins: int | None = None  # in a query reply: the offset that life began at
+    begins: int | None = None  # the offset that life began at
 
 
 class ChunkError(ValueError):
@@ -106,13 +108,16 @@ class ChunkPublisher:
         self.publish, self.chunk_bytes = publish, chunk_bytes
         self.chunks = self.failed = 0
 
-    def __call__(self, offset: int, data: bytes, fresh: bool, life: int | None = None) -> None:
+    def __call__(self, offset: int, data: bytes, fresh: bool, life: tuple[int, int] | None = None) -> None:
+        """``life``: the writer's ``(life, begins)``, carried by every chunk."""
+        life_id, begins = life if life is not None else (None, None)
         pieces = [data[k:k + self.chunk_bytes] for k in range(0, len(data), self.chunk_bytes)] or [b""]
         for k, piece in enumerate(pieces):
-            self._send(Chunk(offset + k * self.chunk_bytes, piece, fresh and k == 0, life=life))
+            self._send(Chunk(offset + k * self.chunk_bytes, piece, fresh and k == 0, life=life_id, begins=begins))
 
-    def end(self, size: int, life: int | None = None) -> None:
-        self._send(Chunk(size, b"", end=True, life=life))
+    def end(self, size: int, life: tuple[int, int] | None = None) -> None:
+        life_id, begins = life if life is not None else (None, None)
+        self._send(Chunk(size, b"", end=True, life=life_id, begins=begins))
 
     def _send(self, chunk: Chunk) -> None:
         try:
@@ -178,7 +183,6 @@ class StreamAssembler:
         self.stats = StreamStatistics(refused=Counter())
         self._rewritten: int | None = None  # the lowest offset a restarted writer rewrote from, until taken
         self.life: int | None = None  # the writer life whose bytes the copy holds (None: no chunk said yet)
-        self._ended_lives: set[int] = set()
 
     def on_payload(self, payload: bytes) -> None:
         try:
@@ -188,10 +192,14 @@ class StreamAssembler:
             return
         self.add(chunk)
 
-    def add(self, chunk: Chunk) -> None:
+    def add(self, chunk: Chunk) -> bool:
+        """Take ``chunk`` into the copy; False if it was refused (and counted)."""
+        if chunk.life is None and self.life is not None:
+            self.stats.refused["no_life"] += 1  # type: ignore[index]  # every writer says its life
+            return False
         if chunk.life is not None and chunk.life != self.life:
             if not self._enter(chunk):
-                return
+                return False
         elif chunk.fresh and chunk.life is None:  # a writer that does not say its life: fresh is all there is
             self._clip(chunk.offset)
         if chunk.end:
@@ -199,32 +207,32 @@ class StreamAssembler:
             self.stats.ended = True
             self._clip(chunk.offset)
             self._file.truncate(chunk.offset)
-            return
+            return True
         if not chunk.data:
-            return
+            return True
         start, end = chunk.offset, chunk.offset + len(chunk.data)
         if self.covered(start, end):
             self.stats.duplicates += 1
-            return
+            return True
         self._file.seek(start)
         self._file.write(chunk.data)
         self._cover(start, end)
         self.stats.chunks += 1
         self.stats.bytes += len(chunk.data)
+        return True
 
     def _enter(self, chunk: Chunk) -> bool:
-        """A chunk of another life than the copy's: the copy follows it (forgetting what it had from where that
-        life began) if it is the first life seen or says where it began; False: the chunk is dropped."""
+        """A chunk of another life than the copy's: the copy follows a later life (forgetting what it had from
+        where that life began) or the first one it meets; False: the chunk is refused."""
         assert chunk.life is not None
-        if chunk.life in self._ended_lives:
-            self.stats.refused["ended_life"] += 1  # type: ignore[index]  # a late chunk of a crashed writer
-            return False
-        begins = chunk.offset if chunk.fresh else chunk.begins
         if self.life is not None:
-            if begins is None:  # the new life's first chunk went missing: its replies say where it began
+            if chunk.life < self.life:
+                self.stats.refused["ended_life"] += 1  # type: ignore[index]  # late, from a crashed writer
+                return False
+            begins = chunk.offset if chunk.fresh else chunk.begins
+            if begins is None:
                 self.stats.refused["life_start_unknown"] += 1  # type: ignore[index]
                 return False
-            self._ended_lives.add(self.life)
             self._clip(begins)
         self.life = chunk.life
         return True
@@ -311,7 +319,8 @@ async def fill_holes(assembler: StreamAssembler, fetch: Callable[..., Any], key:
             break  # the agent is gone (or refuses): the rest stays missing
         chunk = max(useful, key=lambda c: len(c.data))
         before = assembler.stats.bytes
-        assembler.add(chunk)
+        if not assembler.add(chunk):
+            break  # refused (a reply of an earlier life, say): asking again would get the same
         assembler.stats.fetched_bytes += assembler.stats.bytes - before
         if (final and chunk.size is not None and assembler.size is None
                 and chunk.offset + len(chunk.data) >= chunk.size):

@@ -36,7 +36,7 @@ def _write(path: Path, records: int, sent: list[bytes], *, seed: int = 0, chunk_
         for k in range(records):
             writer.write({"k": "tick", "t": k * 0.01, "v": {"x": [rng.random()]}, "age": {"f2": 0.01}})
     if end:
-        publisher.end(writer.offset, writer.life)
+        publisher.end(writer.offset, (writer.life, writer.begins))
     return writer.life, writer.begins
 
 
@@ -52,7 +52,7 @@ def _serve(path: Path, life: tuple[int, int] | None = None) -> Callable[[str, st
 
 def test_lost_duplicated_and_reordered_chunks_rebuild_the_file_exactly(tmp_path: Path) -> None:
     sent: list[bytes] = []
-    _write(tmp_path / "agent.telemetry", 2000, sent)
+    life = _write(tmp_path / "agent.telemetry", 2000, sent)
     rng = random.Random(1)
     delivered = [c for c in sent if rng.random() > 0.3] + rng.sample(sent, 20)  # 30 % lost, 20 duplicates
     end = [c for c in delivered if decode_chunk(c).end]
@@ -62,28 +62,28 @@ def test_lost_duplicated_and_reordered_chunks_rebuild_the_file_exactly(tmp_path:
     for payload in body + end:
         copy.on_payload(payload)
     assert copy.holes() and copy.stats.duplicates > 0
-    asyncio.run(fill_holes(copy, _serve(tmp_path / "agent.telemetry"), "files/f1"))
+    asyncio.run(fill_holes(copy, _serve(tmp_path / "agent.telemetry", life), "files/f1"))
     copy.close()
     assert (tmp_path / "copy.telemetry").read_bytes() == (tmp_path / "agent.telemetry").read_bytes()
     assert copy.stats.fetched_bytes > 0 and copy.stats.missing_bytes == 0
 
 
 def test_a_collector_that_saw_nothing_fetches_it_all(tmp_path: Path) -> None:
-    _write(tmp_path / "agent.telemetry", 30_000, [])  # > MAX_REPLY_BYTES: several queries
+    life = _write(tmp_path / "agent.telemetry", 30_000, [])  # > MAX_REPLY_BYTES: several queries
     assert (tmp_path / "agent.telemetry").stat().st_size > 2 * MAX_REPLY_BYTES
     copy = StreamAssembler(tmp_path / "copy.telemetry")
-    asyncio.run(fill_holes(copy, _serve(tmp_path / "agent.telemetry"), "files/f1"))
+    asyncio.run(fill_holes(copy, _serve(tmp_path / "agent.telemetry", life), "files/f1"))
     copy.close()
     assert (tmp_path / "copy.telemetry").read_bytes() == (tmp_path / "agent.telemetry").read_bytes()
 
 
 def test_a_restarted_writer_rewrites_its_torn_tail(tmp_path: Path) -> None:
     path, sent = tmp_path / "agent.telemetry", []
-    _write(path, 500, sent)
+    life, begins = _write(path, 500, sent, end=False)
     with open(path, "ab") as f:  # the crash: half a record at the end, already streamed
         torn = msgpack.packb({"k": "tick", "t": 99.0, "v": {"x": [1.0]}})[:9]
         f.write(torn)
-    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn)))
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=life, begins=begins)))
     _write(path, 300, sent, seed=2)  # the restarted agent drops the torn tail and appends from there
     copy = StreamAssembler(tmp_path / "copy.telemetry")
     for payload in sent:
@@ -139,11 +139,11 @@ def test_the_views_mirror_follows_a_restarted_writer_back(tmp_path: Path) -> Non
     from lftrack.agents.view.mirror import RunMirror
 
     path, sent = tmp_path / "agent.telemetry", []
-    _write(path, 500, sent)
+    life, begins = _write(path, 500, sent, end=False)
     with open(path, "ab") as f:
         torn = msgpack.packb({"k": "tick", "t": 99.0, "v": {"x": [1.0]}})[:9]
         f.write(torn)
-    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn)))
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=life, begins=begins)))
     first_life = len(sent)
     _write(path, 300, sent, seed=2)
 
@@ -177,11 +177,11 @@ def test_the_views_mirror_never_splices_a_record_from_two_lives(tmp_path: Path) 
     from lftrack.agents.view.mirror import RunMirror
 
     path, sent = tmp_path / "agent.telemetry", []
-    old_life, _ = _write(path, 500, sent, end=False)
+    old_life, old_begins = _write(path, 500, sent, end=False)
     with open(path, "ab") as f:
         torn = msgpack.packb({"k": "tick", "t": 50.0, "v": {"x": [1.0]}})[:9]
         f.write(torn)
-    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=old_life)))
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=old_life, begins=old_begins)))
     new_life = _write(path, 300, [], seed=2)  # every chunk of the new life lost on the way
 
     mirror = RunMirror(scenarios.load("paper-first-order"), "r1", tmp_path / "view")
@@ -213,3 +213,21 @@ def test_a_late_chunk_of_a_crashed_life_is_refused(tmp_path: Path) -> None:
     asyncio.run(fill_holes(copy, _serve(path, life), "files/f1"))  # what they held comes from the file
     copy.close()
     assert (tmp_path / "copy.telemetry").read_bytes() == path.read_bytes()
+
+
+def test_a_copy_never_goes_back_to_an_earlier_life(tmp_path: Path) -> None:
+    """Lives grow: a copy that follows the third writer refuses what comes late from the second (a chunk delayed
+    in the network, a reply held while a fill round waited), and its fill stops rather than ask again."""
+    path, lives = tmp_path / "agent.telemetry", [[], [], []]
+    for k, sent in enumerate(lives):
+        _write(path, 150, sent, seed=k, end=k == 2)
+    third = StreamAssembler(tmp_path / "copy.telemetry")
+    for payload in lives[0] + lives[2] + lives[1]:
+        third.on_payload(payload)
+    assert third.stats.refused["ended_life"] == len(lives[1])
+    second = decode_chunk(lives[1][0])
+    stale = _serve(path, (second.life, second.begins))  # the server as it answered during the second life
+    asyncio.run(fill_holes(third, stale, "files/f1"))
+    assert third.stats.refused["ended_life"] == len(lives[1]) + 1  # one reply refused, and no more asked
+    assert third.holes() and third.life == decode_chunk(lives[2][0]).life
+    third.close()
