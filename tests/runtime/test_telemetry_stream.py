@@ -40,6 +40,15 @@ def _write(path: Path, records: int, sent: list[bytes], *, seed: int = 0, chunk_
     return writer.life, writer.begins
 
 
+def _crash(path: Path, sent: list[bytes], *, t: float = 99.0) -> None:
+    """A first life of 500 records that crashed halfway through writing one more, already streamed into ``sent``."""
+    life, begins = _write(path, 500, sent, end=False)
+    with open(path, "ab") as f:
+        torn = msgpack.packb({"k": "tick", "t": t, "v": {"x": [1.0]}})[:9]
+        f.write(torn)
+    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=life, begins=begins)))
+
+
 def _serve(path: Path, life: tuple[int, int] | None = None) -> Callable[[str, str, float], Awaitable[list[bytes]]]:
     answer = file_server(path, None if life is None else lambda: life)
 
@@ -79,11 +88,7 @@ def test_a_collector_that_saw_nothing_fetches_it_all(tmp_path: Path) -> None:
 
 def test_a_restarted_writer_rewrites_its_torn_tail(tmp_path: Path) -> None:
     path, sent = tmp_path / "agent.telemetry", []
-    life, begins = _write(path, 500, sent, end=False)
-    with open(path, "ab") as f:  # the crash: half a record at the end, already streamed
-        torn = msgpack.packb({"k": "tick", "t": 99.0, "v": {"x": [1.0]}})[:9]
-        f.write(torn)
-    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=life, begins=begins)))
+    _crash(path, sent)
     _write(path, 300, sent, seed=2)  # the restarted agent drops the torn tail and appends from there
     copy = StreamAssembler(tmp_path / "copy.telemetry")
     for payload in sent:
@@ -139,11 +144,7 @@ def test_the_views_mirror_follows_a_restarted_writer_back(tmp_path: Path) -> Non
     from lftrack.agents.view.mirror import RunMirror
 
     path, sent = tmp_path / "agent.telemetry", []
-    life, begins = _write(path, 500, sent, end=False)
-    with open(path, "ab") as f:
-        torn = msgpack.packb({"k": "tick", "t": 99.0, "v": {"x": [1.0]}})[:9]
-        f.write(torn)
-    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=life, begins=begins)))
+    _crash(path, sent)
     first_life = len(sent)
     _write(path, 300, sent, seed=2)
 
@@ -177,11 +178,7 @@ def test_the_views_mirror_never_splices_a_record_from_two_lives(tmp_path: Path) 
     from lftrack.agents.view.mirror import RunMirror
 
     path, sent = tmp_path / "agent.telemetry", []
-    old_life, old_begins = _write(path, 500, sent, end=False)
-    with open(path, "ab") as f:
-        torn = msgpack.packb({"k": "tick", "t": 50.0, "v": {"x": [1.0]}})[:9]
-        f.write(torn)
-    sent.append(encode_chunk(Chunk(path.stat().st_size - len(torn), torn, life=old_life, begins=old_begins)))
+    _crash(path, sent, t=50.0)
     new_life = _write(path, 300, [], seed=2)  # every chunk of the new life lost on the way
 
     mirror = RunMirror(scenarios.load("paper-first-order"), "r1", tmp_path / "view")
