@@ -319,7 +319,7 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
         chunks = ChunkPublisher(partial(transport.bulk_publish, keys.telemetry_key(opts.run, opts.agent_id)))
         with TelemetryWriter(path, on_flush=chunks) as telemetry:
             transport.serve(keys.files_key(opts.run, opts.agent_id),
-                            file_server(path, lambda: (telemetry.life, telemetry.begins)))
+                            file_server(path, lambda: telemetry.life_mark))
             telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, **start, "run": opts.run,
                              "data_run": data_run, "signed": opts.start_token is not None})
             link: Any = transport
@@ -353,7 +353,7 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
                                  "why": why[0] if why else "stop"})
                 _log.warning("%s: stopped early (%s)", opts.agent_id, why[0] if why else "stop")
                 code = EXIT_STOPPED_EARLY
-        chunks.end(telemetry.offset, (telemetry.life, telemetry.begins))
+        chunks.end(telemetry.offset, telemetry.life_mark)
         if opts.linger > 0 and not stop.is_set():
             await _linger(transport, opts, stop)
         return code

@@ -94,9 +94,14 @@ class TelemetryWriter:
             if self._on_flush is not None and (self._pending or self._fresh):
                 data = bytes(self._pending)
                 self._pending.clear()
-                self._on_flush(self.offset, data, self._fresh, (self.life, self.begins))
+                self._on_flush(self.offset, data, self._fresh, self.life_mark)
                 self.offset += len(data)
                 self._fresh = False
+
+    @property
+    def life_mark(self) -> tuple[int, int]:
+        """``(life, begins)``: what every chunk and file reply of this writer carries."""
+        return self.life, self.begins
 
     def close(self) -> None:
         if self._file is not None:
