@@ -4,7 +4,7 @@ Two processes on loopback, explicit endpoints, no multicast. Both paths are meas
 (one clock, no cross-process clock error) and reported as one-way = RTT / 2:
 
 - raw:       ping ``put`` → pong's zenoh callback re-``put``s the bytes → ping's callback.
-- framework: an agent's message is encoded, published through ``ZenohTransport`` (DROP, express),
+- framework: an agent's message is encoded, published through ``ZenohTransport`` (DROP, DATA_HIGH),
   delivered to the neighbour's asyncio loop, decoded, checked (``check_envelope``) and stored in a
   ``FollowerCore`` mailbox, which then answers the same way; the ping side decodes the answer.
 

@@ -21,8 +21,9 @@ doubling to 1000 ms (a restarted peer is back within ~1 s); unicast open/accept 
 is 2); it only counts if set before zenoh starts, hence before ``import zenoh``.
 
 QoS: estimates are latest-value data, so :meth:`ZenohTransport.publish` uses
-``CongestionControl.DROP`` (a stale estimate is worth less than a fresh one), ``express`` (no
-batching delay) and priority ``DATA_HIGH``; :meth:`ZenohTransport.reliable_publish`
+``CongestionControl.DROP`` (a stale estimate is worth less than a fresh one) and priority ``DATA_HIGH``, not
+``express``: a lone sample goes out as soon as the link is free either way (the same latency here), while an
+express one costs a frame and a write of its own, ~6x the CPU of a put; :meth:`ZenohTransport.reliable_publish`
 (telemetry) uses ``BLOCK`` at ``DATA_LOW``, a separate queue that cannot starve estimates.
 
 Pitfalls: fork worker processes before opening sessions; close every transport (a callback
@@ -91,7 +92,7 @@ TUNED_CONFIG: Mapping[str, str] = MappingProxyType(
 _ESTIMATE_QOS: dict[str, Any] = {
     "congestion_control": zenoh.CongestionControl.DROP,
     "priority": zenoh.Priority.DATA_HIGH,
-    "express": True,
+    "express": False,  # zenoh batches what is queued: ~5 us of CPU per put instead of ~30 (BENCHMARKS "Agent host")
 }
 _RELIABLE_QOS: dict[str, Any] = {
     "congestion_control": zenoh.CongestionControl.BLOCK,
@@ -253,8 +254,9 @@ class _Inbox:
         self._lock = threading.Lock()
         self._scheduled = False
         self.overflowed = 0
+        self._loop_thread = threading.get_ident()  # subscriptions are made on the loop's thread
 
-    def push(self, key: str, data: bytes) -> None:  # zenoh thread
+    def push(self, key: str, data: bytes) -> None:  # zenoh thread, or the loop's (a put of its own session)
         with self._lock:
             if len(self._queue) >= MAX_QUEUED:
                 self._queue.popleft()
@@ -264,7 +266,10 @@ class _Inbox:
                 return
             self._scheduled = True
         with suppress(RuntimeError):  # RuntimeError: the loop is closed, its owner gone
-            self._loop.call_soon_threadsafe(self._drain)
+            if threading.get_ident() == self._loop_thread:  # inside a put of this session: no self-pipe write
+                self._loop.call_soon(self._drain)
+            else:
+                self._loop.call_soon_threadsafe(self._drain)
 
     def _drain(self) -> None:  # loop thread
         queue, deliver = self._queue, self._deliver
@@ -396,7 +401,7 @@ class ZenohTransport:
         self._bytes_out += len(payload)
 
     def publish(self, key: str, payload: bytes) -> None:
-        """Send latest-value data (DROP under congestion, express, priority DATA_HIGH)."""
+        """Send latest-value data (DROP under congestion, priority DATA_HIGH)."""
         self._put(self._res.publishers, key, payload, _ESTIMATE_QOS)
 
     def reliable_publish(self, key: str, payload: bytes) -> None:

@@ -4,9 +4,11 @@ Every hosted agent is :func:`~lftrack.agents.runtime.process.serve_agent` over i
 (:meth:`~lftrack.transport.zenoh_link.ZenohTransport.share`): its own inbox subscription, liveliness token,
 start listener, faults (:class:`~lftrack.transport.faults.FaultyTransport` on its outgoing links), tick plan and
 telemetry file. Keys, payloads and timing are those of an agent process, so its neighbours cannot tell the
-difference; an agent that ends (the run's end, divergence) undeclares its token and subscriptions as a process
-that exits would. Zenoh delivers a publication to the subscribers of its own session, so hosted neighbours talk
-through the same session (``tests/transport/test_zenoh_link.py`` checks it).
+difference. The hosted agents' tick grids are spread over a period (agent ``j`` of ``K`` is shifted by ``j / K``
+of a period, :attr:`~lftrack.agents.runtime.loop.TickPlan.phase`): ticking all at the same instant on one loop, the
+last of them would start ``K`` ticks' work late. An agent that ends (the run's end, divergence) undeclares its
+token and subscriptions as a process that exits would. Zenoh delivers a publication to the subscribers of its own
+session, so hosted neighbours talk through the same session (``tests/transport/test_zenoh_link.py`` checks it).
 
 The launcher groups agents per process (:func:`groups_of`) and connects the hosts' sessions along the graph
 (:func:`group_mesh`); ``lftrack compose --agents-per-container`` groups them per container the same way.
@@ -20,6 +22,7 @@ import math
 import os
 import signal
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +36,8 @@ from lftrack.agents.runtime.process import (
 )
 from lftrack.scenarios import Scenario
 
-__all__ = ["ALONE_UP_TO", "group_mesh", "groups_of", "host_groups", "host_main", "link_group_logs", "per_agent"]
+__all__ = ["ALONE_UP_TO", "group_mesh", "groups_of", "host_groups", "host_main", "link_group_logs", "per_agent",
+           "spread_ticks"]
 
 _log = logging.getLogger("lftrack.host")
 
@@ -57,6 +61,11 @@ def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: 
     if isinstance(per_process, str):
         raise ValueError(f"agents per process must be an integer >= 1 or 'auto', got {per_process!r}")
     return groups_of(agent_ids, per_process)
+
+
+def spread_ticks(agents: Sequence[AgentOptions]) -> list[AgentOptions]:
+    """The hosted ``agents`` with their tick grids spread over a period: agent ``j`` of ``K`` at phase ``j / K``."""
+    return [replace(o, phase=j / len(agents)) for j, o in enumerate(agents)]
 
 
 def per_agent(codes: Mapping[str, int | None], groups: Sequence[Sequence[str]]) -> dict[str, int | None]:
@@ -101,6 +110,7 @@ async def host_main(scenario: Scenario, agents: Sequence[AgentOptions], zenoh_op
     check_agent_ids(scenario, [o.agent_id for o in agents])
     if len({o.agent_id for o in agents}) != len(agents):
         raise ValueError(f"an agent is hosted twice: {[o.agent_id for o in agents]}")
+    agents = spread_ticks(agents)
     loop = asyncio.get_running_loop()
     stops = [asyncio.Event() for _ in agents]
     why: list[str] = []  # what stopped the agents early (a signal, the launcher gone), for their events

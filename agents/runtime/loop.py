@@ -1,7 +1,7 @@
 """The real-time clock of an agent: an asyncio loop driving its :class:`~lftrack.agents.runtime.shell.AgentShell`.
 
 Simulated time is ``t = speed * (wall - t0) + offset``. Ticks are scheduled on an absolute grid
-``t0 + k / (rate * speed)`` (plus seeded jitter), so they do not drift; a tick that wakes more than one
+``t0 + (k + phase) / (rate * speed)`` (plus seeded jitter), so they do not drift; a tick that wakes more than one
 period late skips the slots it missed and counts them. The core integrates over the time that really
 elapsed. The clock is injected, so tests can drive it.
 """
@@ -52,6 +52,11 @@ class TickPlan:
     jitter: float = 0.0  # fraction of a period, uniform in [-jitter/2, +jitter/2]
     offset: float = 0.0  # this agent's clock offset, simulated s
     seed: int = 0
+    phase: float = 0.0  # the grid's shift, a fraction of a period in [0, 1): agents sharing a loop spread their ticks
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.phase < 1.0:
+            raise ValueError(f"tick phase must be in [0, 1) of a period, got {self.phase!r}")
 
     @property
     def period_wall(self) -> float:
@@ -74,10 +79,12 @@ async def run_agent(shell: AgentShell, transport: Transport, plan: TickPlan, *, 
                                                                             plan.sim_time(clock.wall())))
     rng = np.random.default_rng(plan.seed)
     period = plan.period_wall
-    k = max(0, math.ceil((clock.wall() - plan.t0) / period))  # a (re)start joins at the current slot
+    k = max(0, math.ceil((clock.wall() - plan.t0) / period - plan.phase))  # a (re)start joins at the current slot
     try:
         while not stop.is_set():
-            target = plan.t0 + k * period + (rng.uniform(-0.5, 0.5) * plan.jitter * period if plan.jitter else 0.0)
+            target = plan.t0 + (k + plan.phase) * period
+            if plan.jitter:
+                target += rng.uniform(-0.5, 0.5) * plan.jitter * period
             await clock.sleep_until(target)
             if stop.is_set():
                 break

@@ -216,6 +216,7 @@ class AgentOptions:
     seed: int = 0
     linger: float = 0.0  # wall s to keep serving the telemetry file after the end, unless the collector releases
     start_token: bytes | None = None  # the run's start token (LFTRACK_START_TOKEN): only starts signed with it
+    phase: float = 0.0  # tick grid shift, a fraction of a period (a host spreads its agents' ticks over the period)
 
 
 async def _linger(transport: Any, opts: AgentOptions, stop: asyncio.Event) -> None:
@@ -312,7 +313,7 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
         faults = scenario.faults
         plan = TickPlan(t0=start["t0"], rate_hz=rt.rate_of(opts.agent_id), duration=start["duration"],
                         speed=start["speed"], jitter=rt.jitter, offset=faults.clock_offset(opts.agent_id),
-                        seed=opts.seed * 1000 + index)
+                        seed=opts.seed * 1000 + index, phase=opts.phase)
         data_run = keys.data_run_id(opts.run, start["t0"])  # this start's estimate streams: no earlier run's
         core = cores_for(scenario, data_run, only={opts.agent_id})[opts.agent_id]
         path = opts.out / f"{opts.agent_id}.telemetry"
@@ -321,7 +322,8 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
             transport.serve(keys.files_key(opts.run, opts.agent_id),
                             file_server(path, lambda: telemetry.life_mark))
             telemetry.write({"k": "event", "t": 0.0, "what": "start", "agent": opts.agent_id, **start, "run": opts.run,
-                             "data_run": data_run, "signed": opts.start_token is not None})
+                             "data_run": data_run, "signed": opts.start_token is not None,
+                             **({"phase": opts.phase} if opts.phase else {})})
             link: Any = transport
             if not faults.is_none:  # the scenario's [network] faults, on this agent's outgoing links
                 if faults.crashes_of(opts.agent_id):

@@ -56,18 +56,21 @@ def tick_accounting(records: Sequence[Mapping[str, Any]], rate_hz: float) -> lis
     """Per process life that ended cleanly (it wrote its ``stats``): ``(ticked, missed, first slot, last slot)``;
     slots from each tick's time and lateness.
 
-    A real tick at slot ``k`` (wall ``t0 + k / (rate speed)``) woke ``late`` wall seconds after it, so its
-    simulated time is ``t = offset + k / rate + late * speed``: ``k = round((t - offset - late * speed) rate)``.
+    A real tick at slot ``k`` (wall ``t0 + (k + phase) / (rate speed)``) woke ``late`` wall seconds after it, so
+    its simulated time is ``t = offset + (k + phase) / rate + late * speed``:
+    ``k = round((t - offset - late * speed) rate - phase)``.
     """
     out = []
     for life in _lives(records):
         start = life[0]
         speed, offset = start.get("speed"), float(start.get("offset") or 0.0)
+        phase = float(start.get("phase") or 0.0)  # a hosted agent's shifted grid
         ticks = [r for r in life if r.get("k") == "tick"]
         if not ticks:
             continue
         lateness = 0.0 if speed is None else float(speed)  # virtual runs: no lateness, no speed
-        slots = [round((float(r["t"]) - offset - float(r.get("late", 0.0)) * lateness) * rate_hz) for r in ticks]
+        slots = [round((float(r["t"]) - offset - float(r.get("late", 0.0)) * lateness) * rate_hz - phase)
+                 for r in ticks]
         stats = [r for r in life if r.get("k") == "stats"]
         if not stats:
             continue  # killed: its count of missed slots died with it (what it flushed still replays)

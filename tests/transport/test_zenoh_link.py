@@ -131,6 +131,33 @@ async def test_a_session_delivers_to_its_own_subscribers() -> None:
 
 @pytest.mark.asyncio
 @pytest.mark.timeout(30)
+async def test_a_put_heard_by_its_own_session_is_delivered_later_without_waking_the_loop(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Zenoh runs a session's own subscribers inside ``put``, on the loop's thread: the handler still runs later
+    (never inside ``publish``), and the hand-off is a plain ``call_soon``, not a write to the loop's self-pipe."""
+    loop = asyncio.get_running_loop()
+    t = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()]), loop)
+    woken: list[object] = []
+    threadsafe = loop.call_soon_threadsafe
+    monkeypatch.setattr(loop, "call_soon_threadsafe", lambda *a: (woken.append(a[0]), threadsafe(*a))[1])
+    try:
+        rec = Recorder()
+        t.subscribe(inbox_key("z", "f1"), rec)
+        key = data_key("z", "leader", "f1")
+        await rec.wait(lambda calls: bool(calls), poke=lambda: t.publish(key, b"estimate"))
+        for n in range(5):
+            before = len(rec.calls)
+            t.publish(key, b"again %d" % n)
+            assert len(rec.calls) == before  # not inside publish
+            await rec.wait(lambda calls, before=before: len(calls) > before)
+        assert rec.calls[-1] == (key, b"again 4")
+        assert not [f for f in woken if getattr(f, "__qualname__", "") == "_Inbox._drain"]
+    finally:
+        t.close()
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(30)
 async def test_shares_of_a_session_hold_their_own_tokens_and_subscriptions() -> None:
     """Seen from another session (a coordinator, a remote agent), each share behaves as a process of its own:
     its token appears, and goes when the share closes while the session and the other shares live on."""
