@@ -1,6 +1,8 @@
 """Fixtures of the Docker tests: the engine, the image, and one compose project per test (always ``down -v``).
 
-Without an engine or the image the tests skip and say why; with ``CI=true`` they fail instead.
+Without an engine or the image the tests skip and say why; with ``CI=true`` they fail instead. The Docker tests
+run after every other test, so that ``.ci/run`` can build the image while the rest of the suite runs
+(``LFTRACK_IMAGE_BUILD``: the status file of that build, which the image fixture waits for).
 """
 
 from __future__ import annotations
@@ -8,11 +10,33 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 from compose_testkit import IMAGE, REPO, Stack, image_mismatch, run, unavailable
+
+BUILD_WAIT_S = 2400.0  # how long the image fixture waits for a build .ci/run started (its own cap is 1800 s)
+HERE = Path(__file__).parent
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The Docker tests last (a stable sort: the order within each part is kept)."""
+    items.sort(key=lambda item: HERE in Path(str(item.path)).parents)
+
+
+def _wait_for_build(status: Path) -> None:
+    """Wait for the image build started by .ci/run: its status file holds its exit code once it ended."""
+    log = status.with_suffix(".log")
+    deadline = time.monotonic() + BUILD_WAIT_S
+    while not (text := status.read_text().strip() if status.exists() else ""):
+        if time.monotonic() > deadline:
+            unavailable(f"the image build of .ci/run did not end within {BUILD_WAIT_S:g} s (log: {log})")
+        time.sleep(2.0)
+    if text != "0":
+        tail = log.read_text(errors="replace")[-800:] if log.exists() else "(no log)"
+        unavailable(f".ci/build-images (started by .ci/run) failed with exit code {text}: {tail}")
 
 
 @pytest.fixture(scope="session")
@@ -28,6 +52,8 @@ def docker_engine() -> None:
 @pytest.fixture(scope="session")
 def lftrack_image(docker_engine: None) -> str:
     """The project image, (re)built with .ci/build-images when it is missing or stale."""
+    if os.environ.get("LFTRACK_IMAGE_BUILD"):
+        _wait_for_build(Path(os.environ["LFTRACK_IMAGE_BUILD"]))
     present = run("docker", "image", "inspect", IMAGE).returncode == 0
     why = image_mismatch(IMAGE) if present else f"image {IMAGE} is missing"
     if why is None:
