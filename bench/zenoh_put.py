@@ -3,9 +3,9 @@
     python bench/zenoh_put.py [--puts 9000] [--blocks 4]
 
 A subscriber in a second process (peer, loopback TCP) receives every sample; this process publishes 90-byte samples
-on three keys (an agent's three neighbours) at ~3 kHz with the estimates' QoS (DROP, DATA_HIGH), ``express`` on and
-off in alternate blocks. Prints the CPU time of this process (every thread, zenoh's included) per put, and the
-samples the subscriber counted.
+on three keys (an agent's three neighbours), 1 000 passes of 3 puts per second (paced: 3 puts, then a wait), with
+the estimates' QoS (DROP, DATA_HIGH), ``express`` on and off in alternate blocks. Prints the CPU time of this
+process (every thread, zenoh's included) per put, and the samples the subscriber counted.
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ import time
 import zenoh
 
 from lftrack.transport.zenoh_link import free_tcp_endpoint
+
+PASSES_HZ = 1000.0  # passes of 3 puts per second: 3 000 puts per second
 
 _SUBSCRIBER = textwrap.dedent("""
     import sys, time, zenoh
@@ -64,12 +66,13 @@ def main(argv: list[str] | None = None) -> int:
                                               congestion_control=zenoh.CongestionControl.DROP,
                                               priority=zenoh.Priority.DATA_HIGH) for j in range(3)]
             time.sleep(0.3)
-            cpu = time.process_time()
+            cpu, start = time.process_time(), time.perf_counter()
             for k in range(args.puts // 3):
                 for pub in pubs:
                     pub.put(payload)
-                if k % 10 == 0:
-                    time.sleep(0.001)  # ~3 kHz, as a host's publications come, not one burst
+                pause = start + (k + 1) / PASSES_HZ - time.perf_counter()  # an agent's tick: 3 puts, then a wait
+                if pause > 0:
+                    time.sleep(pause)
             cpu = time.process_time() - cpu
             sent += 3 * (args.puts // 3)
             print(f"| {block + 1} | {express} | {1e6 * cpu / (3 * (args.puts // 3)):.1f} |", flush=True)

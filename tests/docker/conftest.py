@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from compose_testkit import IMAGE, REPO, Stack, image_mismatch, run, unavailable
 
-BUILD_WAIT_S = 2400.0  # how long the image fixture waits for a build .ci/run started (its own cap is 1800 s)
+BUILD_WAIT_S = 2400.0  # how long the Docker tests wait for a build .ci/run started (its own cap is 1800 s)
 HERE = Path(__file__).parent
 
 
@@ -26,17 +26,53 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=lambda item: HERE in Path(str(item.path)).parents)
 
 
-def _wait_for_build(status: Path) -> None:
-    """Wait for the image build started by .ci/run: its status file holds its exit code once it ended."""
-    log = status.with_suffix(".log")
-    deadline = time.monotonic() + BUILD_WAIT_S
-    while not (text := status.read_text().strip() if status.exists() else ""):
-        if time.monotonic() > deadline:
-            unavailable(f"the image build of .ci/run did not end within {BUILD_WAIT_S:g} s (log: {log})")
-        time.sleep(2.0)
-    if text != "0":
-        tail = log.read_text(errors="replace")[-800:] if log.exists() else "(no log)"
-        unavailable(f".ci/build-images (started by .ci/run) failed with exit code {text}: {tail}")
+def _build_status() -> Path | None:
+    value = os.environ.get("LFTRACK_IMAGE_BUILD")
+    return Path(value) if value else None
+
+
+def _builder_alive(status: Path) -> bool:
+    try:
+        os.kill(int(status.with_suffix(".pid").read_text()), 0)
+    except (OSError, ValueError):
+        return False
+    return True
+
+
+_waited: list[str] = []  # the build's exit code once waited for ("" if it never said)
+
+
+def _await_build(status: Path) -> str:
+    """The exit code the build started by .ci/run wrote in ``status``, once it has; "" if it died without one or
+    did not end within :data:`BUILD_WAIT_S`. Waited for once per session."""
+    if not _waited:
+        deadline = time.monotonic() + BUILD_WAIT_S
+        while not (text := status.read_text().strip() if status.exists() else ""):
+            if time.monotonic() > deadline or not _builder_alive(status):
+                break
+            time.sleep(2.0)
+        _waited.append(text)
+    return _waited[0]
+
+
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item: pytest.Item, nextitem: pytest.Item | None) -> Iterator[None]:
+    """Wait for .ci/run's image build before the first Docker test starts, outside its timeout (pytest-timeout
+    counts fixture setup; this wrapper runs around it)."""
+    status = _build_status()
+    if status is not None and "lftrack_image" in getattr(item, "fixturenames", ()):
+        _await_build(status)
+    yield
+
+
+def _check_build(status: Path) -> None:
+    code, log = _await_build(status), status.with_suffix(".log")
+    if code == "0":
+        return
+    tail = log.read_text(errors="replace")[-800:] if log.exists() else "(no log)"
+    if not code:
+        unavailable(f"the image build of .ci/run ended without an exit code or took over {BUILD_WAIT_S:g} s: {tail}")
+    unavailable(f".ci/build-images (started by .ci/run) failed with exit code {code}: {tail}")
 
 
 @pytest.fixture(scope="session")
@@ -52,8 +88,8 @@ def docker_engine() -> None:
 @pytest.fixture(scope="session")
 def lftrack_image(docker_engine: None) -> str:
     """The project image, (re)built with .ci/build-images when it is missing or stale."""
-    if os.environ.get("LFTRACK_IMAGE_BUILD"):
-        _wait_for_build(Path(os.environ["LFTRACK_IMAGE_BUILD"]))
+    if (status := _build_status()) is not None:
+        _check_build(status)
     present = run("docker", "image", "inspect", IMAGE).returncode == 0
     why = image_mismatch(IMAGE) if present else f"image {IMAGE} is missing"
     if why is None:

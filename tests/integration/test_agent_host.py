@@ -39,10 +39,12 @@ def test_a_host_of_every_agent_equals_its_replay(tmp_path: Path) -> None:
     run_to_dir(scenario, tmp_path / "run", speed=1.0, duration=10.0, agents_per_process=len(scenario.agent_ids))
     assert _processes(tmp_path / "run") == 1
     assert_sound(tmp_path / "run", min_delivery=0.9)
-    for agent in scenario.agent_ids:  # one telemetry file per agent, each with its own start and stats
+    n = len(scenario.agent_ids)
+    for j, agent in enumerate(scenario.agent_ids):  # one telemetry file per agent, each with its own start and stats
         records = read_records(tmp_path / "run" / "agents" / f"{agent}.telemetry")
         starts = [r for r in records if r["k"] == "event" and r["what"] == "start"]
         assert [s["agent"] for s in starts] == [agent]
+        assert starts[0].get("phase", 0.0) == j / n  # the host spread its agents' ticks over the period
         assert sum(r["k"] == "stats" for r in records) == 1
 
 

@@ -74,7 +74,7 @@ def test_a_start_in_the_middle_of_the_run_joins_at_the_next_shifted_slot(tmp_pat
 def test_the_soundness_check_counts_the_slots_of_a_shifted_grid(tmp_path: Path, phase: float) -> None:
     """Half a period is where rounding the unshifted slot would go either way (round(2.5) == 2, round(3.5) == 4)."""
     plan = TickPlan(t0=100.0, rate_hz=RATE, duration=2.0, phase=phase)
-    _, _, _ = _ticks(tmp_path, plan, start=100.0)
+    _ticks(tmp_path, plan, start=100.0)
     ticks = read_records(tmp_path / "f2.telemetry")
     start = {"k": "event", "t": 0.0, "what": "start", "agent": "f2", "speed": 1.0, "phase": phase}
     [(ticked, missed, first, last)] = tick_accounting([start, *ticks], RATE)
