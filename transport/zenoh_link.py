@@ -23,8 +23,9 @@ is 2); it only counts if set before zenoh starts, hence before ``import zenoh``.
 QoS: estimates are latest-value data, so :meth:`ZenohTransport.publish` uses
 ``CongestionControl.DROP`` (a stale estimate is worth less than a fresh one) and priority ``DATA_HIGH``, not
 ``express``: a lone sample goes out as soon as the link is free either way (the same latency here), while an
-express one costs a frame and a write of its own, ~6x the CPU of a put; :meth:`ZenohTransport.reliable_publish`
-(telemetry) uses ``BLOCK`` at ``DATA_LOW``, a separate queue that cannot starve estimates.
+express one costs a frame and a write of its own (1.3-1.6x the CPU of a put paced as an agent's, ~7x in
+bursts); :meth:`ZenohTransport.reliable_publish` (telemetry) uses ``BLOCK`` at ``DATA_LOW``, a separate queue that
+cannot starve estimates.
 
 Pitfalls: fork worker processes before opening sessions; close every transport (a callback
 subscriber owns a non-daemon thread that hangs interpreter exit; an exit hook closes
@@ -92,7 +93,7 @@ TUNED_CONFIG: Mapping[str, str] = MappingProxyType(
 _ESTIMATE_QOS: dict[str, Any] = {
     "congestion_control": zenoh.CongestionControl.DROP,
     "priority": zenoh.Priority.DATA_HIGH,
-    "express": False,  # zenoh batches what is queued: ~5 us of CPU per put instead of ~30 (BENCHMARKS "Agent host")
+    "express": False,  # zenoh batches what is queued: less CPU per put, same latency (BENCHMARKS "Agent host")
 }
 _RELIABLE_QOS: dict[str, Any] = {
     "congestion_control": zenoh.CongestionControl.BLOCK,
