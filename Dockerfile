@@ -60,9 +60,10 @@ RUN set -eu; \
     sp=$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])'); \
     find "$sp" -depth -type d -name tests \
         \( -path '*/numpy/*' -o -path '*/scipy/*' -o -path '*/matplotlib/*' \
-           -o -path '*/fontTools/*' -o -path '*/kiwisolver/*' -o -path '*/contourpy/*' \) \
+           -o -path '*/fontTools/*' -o -path '*/kiwisolver/*' -o -path '*/contourpy/*' \
+           -o -path '*/numba/*' \) \
         -exec rm -rf {} +; \
-    python -c 'import numpy, scipy, zenoh, msgpack, matplotlib.pyplot'
+    python -c 'import numpy, scipy, zenoh, msgpack, matplotlib.pyplot, numba'
 
 ########################################################################
 # The package itself, without deps, into a separate prefix /pkgroot that the

@@ -4,8 +4,9 @@ Links of one kind (follower → follower, or leader → follower) are laid out a
 receiver ``i``, slot ``s`` (the ``s``-th sender of ``i``). A :class:`Mailbox` holds the latest value per link
 (``held`` = the sender's tick index, ``-1`` not heard) and a ring of pending deliveries, one entry per
 ``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept and the pair counted
-as ``overwritten``, whatever their order of arrival within the tick); :class:`LinkDraws` decides, per tick,
-which links send and after how many ticks the copy is used, with the semantics of
+as ``overwritten``, whatever their order of arrival within the tick), walked by the compiled loops of
+:mod:`._kernels`; :class:`LinkDraws` decides, a block of ticks at a time (the faults do not depend on the
+agents' values), which links send and after how many ticks the copy is used, with the semantics of
 :class:`~lftrack.transport.faults.FaultInjector`:
 
 - delay law plus uniform jitter, clipped at 0, then the delivery rule of
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lftrack.agents.batch import _kernels
 from lftrack.transport.faults import (
     DELIVERY_LEAD,
     Constant,
@@ -106,14 +108,11 @@ class LinkDraws:
         self.normal = bool((self.family >= 2).any())
         self.max_after = int(use_after(np.array([min(bound, MAX_DELAY_S)]), rate)[0])
         fixed = use_after(np.where(self.valid, self.const, self.const.max(initial=0.0)), rate)
-        self.fixed_after: np.ndarray | int = int(fixed.flat[0]) if fixed.size and np.all(fixed == fixed.flat[0]) \
-            else fixed
+        self.fixed_after = np.ascontiguousarray(np.broadcast_to(fixed, shape), dtype=np.int64)
         self.bad = np.zeros(shape, dtype=bool)
         self._rngs = [np.random.default_rng(s) for s in seeds]
         self.counts = {k: np.zeros(shape, dtype=np.int64) for k in ("offered", "lost", "partitioned", "duplicated")}
-        self._block: dict[str, np.ndarray] = {}
-        self._normal: np.ndarray | None = None
-        self._i = _BLOCK
+        self._plan: _Plan | None = None
 
     def _set(self, b: int, i: int, s: int, f: LinkFaults) -> None:
         law, at = f.delay, (b, i, s)
@@ -142,21 +141,18 @@ class LinkDraws:
             names += ["dup", "delay2", "jitter2"]
         return tuple(names)
 
-    def _draws(self) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
-        """This tick's uniforms ``(B, N, S)`` per purpose (and normals ``(2, B, N, S)``), from per-run blocks."""
-        if self._i >= _BLOCK:
-            shape = self.const.shape[1:]
-            names = self._needed()
-            stacked = np.empty((_BLOCK, len(names), len(self._rngs), *shape))
-            for b, rng in enumerate(self._rngs):  # each run its own stream: independent of the batch's make-up
-                stacked[:, :, b] = rng.random((_BLOCK, len(names), *shape))
-            self._block = {name: stacked[:, j] for j, name in enumerate(names)}
-            if self.normal:
-                self._normal = np.stack([rng.standard_normal((_BLOCK, 2, *shape)) for rng in self._rngs], axis=2)
-            self._i = 0
-        i = self._i
-        self._i += 1
-        return {k: v[i] for k, v in self._block.items()}, None if self._normal is None else self._normal[i]
+    def _draws(self, size: int) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """The next block's uniforms ``(size, B, N, S)`` per purpose (and normals ``(size, 2, B, N, S)``): each run
+        draws :data:`_BLOCK` ticks from its own stream, the last block's tail unused."""
+        shape = self.const.shape[1:]
+        names = self._needed()
+        stacked = np.empty((_BLOCK, len(names), len(self._rngs), *shape))
+        for b, rng in enumerate(self._rngs):  # each run its own stream: independent of the batch's make-up
+            stacked[:, :, b] = rng.random((_BLOCK, len(names), *shape))
+        normal = None
+        if self.normal:
+            normal = np.stack([rng.standard_normal((_BLOCK, 2, *shape)) for rng in self._rngs], axis=2)[:size]
+        return {name: stacked[:size, j] for j, name in enumerate(names)}, normal
 
     def _delay(self, u: np.ndarray, jit: np.ndarray, z: np.ndarray | None) -> np.ndarray:
         d = self.const
@@ -168,120 +164,135 @@ class LinkDraws:
         d = np.maximum(d + self.jitter * (2.0 * jit - 1.0), 0.0)
         return use_after(np.minimum(d, MAX_DELAY_S), self.rate)
 
-    def plan(self, t: float, sending: np.ndarray) -> tuple[np.ndarray, np.ndarray | int, np.ndarray | None]:
-        """Which of the ``sending`` links ``(B, N, S)`` deliver, after how many ticks, and which send a second copy.
+    def plan(self, k: int, t: np.ndarray, alive: np.ndarray | None) -> tuple[np.ndarray, np.ndarray,
+                                                                           np.ndarray | None]:
+        """Which links deliver the copy sent at tick ``k``, after how many ticks, and which send a second copy.
 
-        Returns ``(delivered, after, after2 or None)``; ``after2 > 0`` where a duplicate leaves. Counts what it
-        did in :attr:`counts` (per link: offered, lost, partitioned, duplicated)."""
-        self.counts["offered"] += sending
+        Returns ``(delivered, after, after2 or None)``, each ``(B, N, S)``; ``after2 > 0`` where a duplicate leaves.
+        The links' fates are drawn a block of :data:`_BLOCK` ticks at a time (``alive``: ``(B, N, S)``, whether
+        each link's sender is alive at the block's first tick, None when all are) and counted then in
+        :attr:`counts`; :meth:`stop` takes back what a sender that stops later in the block would have sent."""
+        if self._plan is None or k >= self._plan.end:
+            self._plan = self._plan_block(k, t, alive)
+        plan, i = self._plan, k - self._plan.start
+        after = plan.after if plan.after.ndim == 3 else plan.after[i]
+        after2 = plan.after2[i] if plan.duplicated is not None and plan.duplicated[i].any() else None
+        return plan.delivered[i], after, after2
+
+    def stop(self, k: int, links: np.ndarray) -> None:
+        """The senders of ``links`` ``(B, N, S)`` send nothing from tick ``k`` on: uncount the rest of the block."""
+        plan = self._plan
+        if plan is None or k >= plan.end:
+            return
+        rest = slice(k - plan.start, None)
+        for name, mask in (("offered", plan.sending), ("lost", plan.lost), ("partitioned", plan.cut),
+                           ("duplicated", plan.duplicated)):
+            if mask is not None:
+                self.counts[name] -= (mask[rest] & links).sum(axis=0)
+        keep = np.ones(plan.delivered.shape, dtype=bool)
+        keep[rest] = ~links
+        plan.delivered = plan.delivered & keep
+        if plan.duplicated is not None:
+            plan.duplicated = plan.duplicated & keep
+            plan.after2 = np.where(keep, plan.after2, 0)
+
+    def _plan_block(self, k0: int, t: np.ndarray, alive: np.ndarray | None) -> _Plan:
+        size = min(_BLOCK, t.size - k0)
+        shape = (size, *self.valid.shape)
+        sending = np.broadcast_to(self.valid if alive is None else self.valid & alive, shape)
+        self.counts["offered"] += size * sending[0]
+        plan = _Plan(k0, k0 + size, sending, np.ascontiguousarray(sending), self.fixed_after)
         if not (self.random_delay or self.lossy or self.dups or self.windows):
-            return sending, self.fixed_after, None
-        u, z = self._draws()
-        after = self._delay(u["delay"], u["jitter"], None if z is None else z[0]) if self.random_delay \
-            else self.fixed_after
+            return plan
+        u, z = self._draws(size)
+        if self.random_delay:
+            plan.after = self._delay(u["delay"], u["jitter"], None if z is None else z[:, 0])
         delivered = sending
-        cut = None
+        sent_at = t[k0:k0 + size, None, None, None]
         for start, end, links in self.windows:
-            if start <= t < end:
-                cut = links if cut is None else cut | links
-        if cut is not None:
-            cut = cut & sending
-            self.counts["partitioned"] += cut
-            delivered = delivered & ~cut
+            inside = (start <= sent_at) & (sent_at < end)
+            if inside.any():
+                plan.cut = (inside & links) if plan.cut is None else plan.cut | (inside & links)
+        if plan.cut is not None:
+            plan.cut &= sending
+            self.counts["partitioned"] += plan.cut.sum(axis=0)
+            delivered = delivered & ~plan.cut
         if self.lossy:
-            if self.bursts:
+            p = self.p_loss
+            if self.bursts:  # the chain steps once per message sent, in order
                 p_gb, p_bg, good, bad_loss = self.ge_p
-                p = np.where(self.ge, np.where(self.bad, bad_loss, good), self.p_loss)
-                step = np.where(self.bad, u["chain"] >= p_bg, u["chain"] < p_gb)
-                self.bad = np.where(self.ge & sending, step, self.bad)
-            else:
-                p = self.p_loss
-            lost = (u["loss"] < p) & delivered
-            self.counts["lost"] += lost
-            delivered = delivered & ~lost
-        after2 = None
+                p = np.empty(shape)
+                for i in range(size):
+                    p[i] = np.where(self.ge, np.where(self.bad, bad_loss, good), self.p_loss)
+                    step = np.where(self.bad, u["chain"][i] >= p_bg, u["chain"][i] < p_gb)
+                    self.bad = np.where(self.ge & sending[i], step, self.bad)
+            plan.lost = (u["loss"] < p) & delivered
+            self.counts["lost"] += plan.lost.sum(axis=0)
+            delivered = delivered & ~plan.lost
         if self.dups:
-            dup = delivered & (u["dup"] < self.p_dup)
-            if dup.any():
-                self.counts["duplicated"] += dup
-                after2 = np.where(dup, self._delay(u["delay2"], u["jitter2"], None if z is None else z[1]), 0)
-        if not isinstance(after, int):
-            after = np.broadcast_to(after, sending.shape)
-        return delivered, after, after2
+            plan.duplicated = delivered & (u["dup"] < self.p_dup)
+            self.counts["duplicated"] += plan.duplicated.sum(axis=0)
+            plan.after2 = np.where(plan.duplicated, self._delay(u["delay2"], u["jitter2"],
+                                                                None if z is None else z[:, 1]), 0)
+        plan.delivered = np.ascontiguousarray(delivered)
+        return plan
+
+
+@dataclass
+class _Plan:
+    """One block of ticks ``[start, end)`` of a link kind: ``(ticks, B, N, S)`` arrays."""
+
+    start: int
+    end: int
+    sending: np.ndarray
+    delivered: np.ndarray
+    after: np.ndarray  # (B, N, S) the same at every tick, or (ticks, B, N, S)
+    after2: np.ndarray | None = None
+    lost: np.ndarray | None = None
+    cut: np.ndarray | None = None
+    duplicated: np.ndarray | None = None
 
 
 class Mailbox:
-    """Latest value per link ``(B, N, S)`` of ``fields`` (each value of shape ``(dim,)``), and pending copies."""
+    """Latest value per link ``(B, N, S)`` of ``fields``, and the pending copies (:mod:`._kernels` has the layout).
 
-    def __init__(self, fields: tuple[str, ...], shape: tuple[int, int, int], dim: int, ring: int) -> None:
-        self.fields, self.ring = fields, ring
+    A pending copy is its sender's tick only; its values are read when it arrives from ``history``, the senders'
+    values by tick (a ring the engine writes every tick, or the leader's whole track)."""
+
+    def __init__(self, fields: tuple[str, ...], shape: tuple[int, int, int], ring: int, history: np.ndarray,
+                 src: np.ndarray) -> None:
+        self.fields, self.ring, self.history = fields, ring, history
+        self.src = np.ascontiguousarray(src, dtype=np.int64)
         self.held = np.full(shape, -1, dtype=np.int64)  # sender's tick of the value held, -1 none
-        self.values = {q: np.zeros((*shape, dim)) for q in fields}
+        self.values = np.zeros((len(fields), *shape, history.shape[-1]))
         self.pending = np.full((ring, *shape), -1, dtype=np.int64)
-        self.pending_values = {q: np.zeros((ring, *shape, dim)) for q in fields}
-        self.received = np.zeros(shape, dtype=np.int64)
-        self.stale = np.zeros(shape, dtype=np.int64)
-        self.overwritten = np.zeros(shape, dtype=np.int64)
-        self.expired = np.zeros(shape, dtype=np.int64)
-        self.ordered = False  # copies arrive in send order (no random delay, no duplicates): none is stale
+        self.counts = np.zeros((4, *shape), dtype=np.int64)
+
+    received = property(lambda self: self.counts[0])
+    stale = property(lambda self: self.counts[1])
+    overwritten = property(lambda self: self.counts[2])
+    expired = property(lambda self: self.counts[3])
 
     @property
     def heard(self) -> np.ndarray:
         return self.held >= 0
 
-    def arrive(self, k: int) -> None:
-        """Deliver the copies used at tick ``k``: kept where newer than the value held.
+    def arrive(self, k: int, t: np.ndarray, max_age: float | None, alive: np.ndarray, ages: np.ndarray) -> None:
+        """Take the copies used at tick ``k`` (kept where newer than the value held), drop values older than
+        ``max_age`` (``runtime.max_age``: not heard until a newer copy arrives); ``ages`` gets what is held. A
+        receiver no longer ``alive`` ``(B, N)`` takes nothing (a diverged agent's process has stopped).
 
         Copies used at a tick arrive after the previous tick read the mailbox, so none is overwritten before use
-        during the run (only the ones drained after the last tick); with in-order links (:attr:`ordered`) none is
-        stale either, and those counts are skipped."""
-        slot = k % self.ring
-        pend = self.pending[slot]
-        newer = pend > self.held
-        if not self.ordered:
-            self.stale += (pend >= 0) & ~newer
-        if newer.any():
-            self.received += newer
-            np.copyto(self.held, pend, where=newer)
-            for q in self.fields:
-                np.copyto(self.values[q], self.pending_values[q][slot], where=newer[..., None])
-        pend.fill(-1)
+        during the run, only the ones drained after the last tick."""
+        _kernels.arrive(k, t, -1.0 if max_age is None else max_age, self.held, self.values, self.pending,
+                        self.counts, self.history, self.src, alive, ages)
 
-    def drain(self, k: int) -> None:
+    def drain(self, k: int, alive: np.ndarray) -> None:
         """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs
         dry); a copy replacing one no tick used counts as ``overwritten``."""
-        unused = np.zeros(self.held.shape, dtype=bool)
-        for j in range(k, k + self.ring):
-            before = self.received.copy()
-            self.arrive(j)
-            newer = self.received > before
-            self.overwritten += newer & unused
-            unused |= newer
+        _kernels.drain(k, self.held, self.values, self.pending, self.counts, self.history, self.src, alive)
 
-    def expire(self, k: int, t: np.ndarray, max_age: float) -> None:
-        """Drop values older than ``max_age`` (``runtime.max_age``): not heard until a newer copy arrives."""
-        old = self.heard & (t[k] - t[np.maximum(self.held, 0)] > max_age)
-        self.expired += old
-        self.held = np.where(old, -1, self.held)
-
-    def post(self, k: int, values: dict[str, np.ndarray], delivered: np.ndarray, after: np.ndarray | int) -> None:
-        """Copies sent at tick ``k`` (``values[q]`` of shape ``(B, N, S, dim)``) used ``after`` ticks later
-        (an int: the same for every link)."""
-        if isinstance(after, int):
-            slot = (k + after) % self.ring
-            pend = self.pending[slot]
-            if not self.ordered:  # in-order links post one copy per slot: nothing to overwrite
-                self.overwritten += delivered & (pend >= 0)
-            np.copyto(pend, k, where=delivered)
-            for q in self.fields:
-                np.copyto(self.pending_values[q][slot], values[q], where=delivered[..., None])
-            return
-        if not delivered.any():
-            return
-        where = np.nonzero(delivered)
-        slots = (k + after[where]) % self.ring
-        self.overwritten[where] += self.pending[(slots, *where)] >= 0
-        self.pending[(slots, *where)] = k
-        for q in self.fields:
-            v = values[q]
-            self.pending_values[q][(slots, *where)] = np.broadcast_to(v, (*delivered.shape, v.shape[-1]))[where]
+    def post(self, k: int, delivered: np.ndarray, after: np.ndarray) -> None:
+        """Copies sent at tick ``k`` on the ``delivered`` links ``(B, N, S)``, used ``after`` ticks later; their
+        values are the senders' ``history`` at ``k``."""
+        _kernels.post(k, delivered, after, self.pending, self.counts)

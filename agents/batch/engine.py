@@ -5,8 +5,8 @@ Every follower of every run ticks on the shared grid ``t_k = k / rate`` and does
 
 1. steps over ``t_k - t_{k-1}`` with the previous tick's inputs held (:meth:`Algorithm.advance`: explicit Euler or
    the algorithm's implicit ``discrete_step``);
-2. takes the copies that arrived (:class:`~lftrack.agents.batch._links.Mailbox`), drops values older than
-   ``runtime.max_age``;
+2. takes the copies that arrived (:class:`~lftrack.agents.batch._links.Mailbox`, its loops over links compiled
+   in :mod:`~lftrack.agents.batch._kernels`), drops values older than ``runtime.max_age``;
 3. evaluates the leader values in use (``b`` = 0 until the leader is heard; ``rebase`` when ``b`` switches), the
    neighbour terms ``sum_j a_ij (q_i - q_j)`` over the neighbours heard (summed in the agent's neighbour order),
    ``observe`` and ``rhs`` of the plug-in, called once on arrays with a leading batch axis;
@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lftrack.agents.batch import _kernels
 from lftrack.agents.batch._links import LinkDraws, LinkSet, Mailbox
 from lftrack.agents.core.algorithm import LEADER_SIGNALS
 from lftrack.agents.core.discrete import Step
@@ -160,13 +161,17 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     links = {"followers": follower_links(scenario), "leader": leader_links(scenario)}
     faults = {k: LinkDraws(ls, models, [np.random.SeedSequence([seed, 12, j]) for seed in seeds], rate)
               for j, (k, ls) in enumerate(links.items())}
-    boxes = {"followers": Mailbox(alg.shared, (B, *links["followers"].valid.shape), dim,
-                                  faults["followers"].max_after + 2),
-             "leader": Mailbox(alg.leader_fields, (B, N, 1), dim, faults["leader"].max_after + 2)}
-    for name, box in boxes.items():
-        box.ordered = not (faults[name].random_delay or faults[name].dups)
     fl, ll = links["followers"], links["leader"]
     track = leader_track(scenario, t) if leader is None else leader
+    ring = faults["followers"].max_after + 2
+    lead_history = np.stack([track[q] for q in alg.leader_fields], axis=1)[:, None, None]  # (K, 1, 1, F, dim)
+    boxes = {"followers": Mailbox(alg.shared, (B, *fl.valid.shape), ring, np.zeros((ring, B, N, len(alg.shared), dim)),
+                                  fl.src),
+             "leader": Mailbox(alg.leader_fields, (B, N, 1), faults["leader"].max_after + 2,
+                               np.ascontiguousarray(lead_history), ll.src)}
+    fbox, lbox = boxes["followers"], boxes["leader"]
+    signal_field = np.array([alg.leader_fields.index(q) if q in alg.leader_fields else -1 for q in LEADER_SIGNALS])
+    max_age = rt.max_age
     state = {k: np.broadcast_to(v, (B, N, dim)).copy()
              for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()}
     recorded = {name: np.empty((rec.size, B, N, dim)) for name in alg.recorded}  # every row is written
@@ -174,14 +179,8 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     ages = {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()}  # written every tick
     alive = np.ones((B, N), dtype=bool)
     died = np.full((B, N), K)
-    b_full = np.where(ll.valid, ll.weight, 0.0)[None]  # (1, N, 1)
-    w_slots = [fl.weight[None, :, s, None] for s in range(fl.valid.shape[1])]
-    f_valid = np.broadcast_to(fl.valid[None], (B, *fl.valid.shape))
-    l_valid = np.broadcast_to(ll.valid[None], (B, N, 1))
-    zero = np.zeros((B, N, dim))
-    full_degree = np.zeros((B, N, 1))
-    for w in w_slots:
-        full_degree = full_degree + w
+    f_valid, l_valid = np.ascontiguousarray(fl.valid), np.ascontiguousarray(ll.valid)
+    f_weight, l_weight = np.ascontiguousarray(fl.weight), np.ascontiguousarray(ll.weight)
     everybody_alive = True
     held = None  # (leader, b, nbr, degree, obs, rate) of the previous tick
     for k in range(K):
@@ -191,42 +190,25 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
             state = alg.advance(state, obs, nbr, lead, b_in, p, Step(now - t[k - 1], degree), ds=ds,
                                 implicit=implicit)
         for name, box in boxes.items():
-            box.arrive(k)
-            if rt.max_age is not None:
-                box.expire(k, t, rt.max_age)
-            ages[name][k] = box.held
-        lbox = boxes["leader"]
-        heard_l = lbox.heard[..., 0:1] & ll.valid[None]  # (B, N, 1)
-        lead_new = {q: (np.where(heard_l, lbox.values[q][:, :, 0], 0.0) if q in lbox.values else zero)
-                    for q in LEADER_SIGNALS}
-        b_new = np.where(heard_l, b_full, 0.0)
+            box.arrive(k, t, max_age, alive, ages[name][k])
+        heard_f, degree, lead, b_new = _kernels.in_use(fbox.held, f_valid, f_weight, lbox.held, l_valid, l_weight,
+                                                       lbox.values, signal_field)
+        lead_new = dict(zip(LEADER_SIGNALS, lead, strict=True))
         if held is not None and alg.rebase is not None:
             changed = held[1] != b_new
             if changed.any():
                 moved = alg.rebase(state, held[0], held[1], lead_new, b_new, p)
                 state = {q: np.where(changed, moved[q], v) for q, v in state.items()}
         obs = alg.observe(state, lead_new, b_new, p)
-        fbox = boxes["followers"]
-        heard_f = fbox.heard | ~fl.valid[None]  # padding slots count as heard with weight 0
-        everyone = bool(heard_f.all())
-        nbr: dict[str, np.ndarray] = {}
-        degree = full_degree
-        if not everyone:
-            degree = np.zeros((B, N, 1))
-            for s, w in enumerate(w_slots):
-                degree = degree + np.where(heard_f[:, :, s, None], w, 0.0)
-        for q in alg.shared:  # summed over the neighbours heard, in the agent's order (the same rounding)
-            acc = zero
-            for s, w in enumerate(w_slots):
-                term = w * (obs[q] - fbox.values[q][:, :, s])
-                acc = acc + (term if everyone else np.where(heard_f[:, :, s, None], term, 0.0))
-            nbr[q] = acc
+        shared = tuple(obs[q] for q in alg.shared)
+        nbr = dict(zip(alg.shared, _kernels.neighbour_sums(shared, fbox.values, heard_f, f_weight), strict=True))
         ds, u = alg.rhs(state, obs, nbr, lead_new, b_new, p)
         if not np.isfinite(u.sum()):
             bad = alive & ~np.isfinite(u.sum(axis=-1))
             died[bad] = k
             alive &= ~bad
             everybody_alive = False
+            faults["followers"].stop(k, bad[:, fl.src] & f_valid[None])
         held = (lead_new, b_new, nbr, degree, obs, ds)
         if slot_of[k] >= 0:
             j = slot_of[k]
@@ -236,23 +218,20 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
                 recorded[name][j] = value if everybody_alive else np.where(alive[..., None], value, np.nan)
             for name in lead_rec:
                 lead_rec[name][j] = track[name][k]
-        # the messages of this tick
-        sending = f_valid if everybody_alive else alive[:, fl.src] & f_valid
-        values = {q: obs[q][:, fl.src] for q in alg.shared}
-        _post(fbox, faults["followers"], k, now, sending, values)
-        lvalues = {q: track[q][k] for q in alg.leader_fields}  # (dim,): broadcast to every link
-        _post(lbox, faults["leader"], k, now, l_valid, lvalues)
+        # the messages of this tick: the followers' values go into the ring their copies are read from
+        _kernels.store(k, shared, fbox.history)
+        _post(fbox, faults["followers"], k, t, None if everybody_alive else alive[:, fl.src])
+        _post(lbox, faults["leader"], k, t, None)
     for box in boxes.values():
-        box.drain(K)
+        box.drain(K, alive)
     counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
               for name in ("offered", "lost", "partitioned", "duplicated")}
     sent = faults["followers"].counts["offered"]  # every message a live follower published, per link
     return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
 
 
-def _post(box: Mailbox, lf: LinkDraws, k: int, now: float, sending: np.ndarray,
-          values: dict[str, np.ndarray]) -> None:
-    delivered, after, after2 = lf.plan(now, sending)
-    box.post(k, values, delivered, after)
+def _post(box: Mailbox, lf: LinkDraws, k: int, t: np.ndarray, alive: np.ndarray | None) -> None:
+    delivered, after, after2 = lf.plan(k, t, alive)
+    box.post(k, delivered, after)
     if after2 is not None:
-        box.post(k, values, after2 > 0, after2)
+        box.post(k, after2 > 0, after2)

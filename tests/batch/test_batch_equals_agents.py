@@ -13,6 +13,7 @@ from scipy import stats
 from lftrack import scenarios
 from lftrack.agents.batch import analyse_runs, simulate_batch, unbatchable
 from lftrack.agents.batch._analysis import network_of, series_of
+from lftrack.agents.batch._links import _BLOCK
 from lftrack.agents.runtime.results import merge_run, network_statistics
 from lftrack.agents.runtime.virtual import simulate_virtual, summarize
 from lftrack.scenarios import Scenario
@@ -97,15 +98,27 @@ def test_the_metrics_are_those_of_the_agent_runner() -> None:
     assert [w["code"] for w in rows[0]["health"]["warnings"]] == [w["code"] for w in reference["health"]["warnings"]]
 
 
-def test_a_diverging_run_is_marked_diverged_by_both() -> None:
+@pytest.mark.parametrize("model", [FaultModel(), FaultModel(
+    default=LinkFaults(delay=Constant(0.01)), partitions=(Partition(11.5, 12.0, links=(("f1", "f2"),)),))],
+    ids=["fault-free", "10 ms, partition"])
+def test_a_diverging_run_is_marked_diverged_by_both(model: FaultModel) -> None:
     # The agents' guard refuses estimates beyond [runtime] plausible, which the batched engine does not model:
-    # unbounded here, so that both see the same divergence.
+    # unbounded here, so that both see the same divergence. The agents stop mid-way through a block of the
+    # engine's fault draws: what they would have sent after it is neither delivered nor counted.
     base = _load("baseline-first-order", rate_hz=100.0, plausible=math.inf)
     sc = dataclasses.replace(base, params=dataclasses.replace(base.params, k1=80.0))
-    runs, agents, _ = _both(sc, FaultModel(), duration=12.0)
+    runs, agents, _ = _both(sc, model, duration=12.0)
     died = {fid: float(runs.t[k]) for fid, k in zip(sc.graph.ids, runs.died[0], strict=True) if k < runs.t.size}
     events = {a: r["t"] for a, recs in agents.records.items() for r in recs if r.get("what") == "diverged"}
     assert died and died == events
+    assert all(k % _BLOCK for k in runs.died[0])  # inside a block
+    net_agents = network_statistics(agents.records, {a: sc.runtime.rate_of(a) for a in sc.agent_ids},
+                                    sc.runtime.speed)
+    assert network_of(sc, runs, 0)["links"] == net_agents["links"]
+    counted = agents.fault_statistics
+    assert {k: int(v[0]) for k, v in runs.faults.items()} == {
+        "offered": counted.offered, "lost": counted.lost, "partitioned": counted.partitioned,
+        "duplicated": counted.duplicated}
 
 
 def _metric_over_seeds(sc: Scenario, model: FaultModel, seeds: int, duration: float) -> tuple[np.ndarray, np.ndarray]:

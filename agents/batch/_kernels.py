@@ -1,0 +1,171 @@
+"""The batched engine's per-tick loops over links, compiled (numba): what arrives, what is in use, what is sent.
+
+Only bookkeeping lives here — mailboxes, the neighbour sums, the leader values in use; the algorithms' algebra
+stays in the plug-ins, evaluated on arrays by numpy. Arrays (``B`` runs, ``N`` receivers, ``S`` slots, ``F``
+fields, ``dim`` components):
+
+- a mailbox: ``held`` ``(B, N, S)`` the sender's tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``,
+  ``pending`` ``(R, B, N, S)`` the sender's tick of the copy used at tick ``j`` in row ``j % R`` (-1: none),
+  ``counts`` ``(4, B, N, S)``: received, stale, overwritten, expired;
+- the senders' values by tick, ``history`` ``(H, B or 1, senders, F, dim)``, row ``tick % H``; ``src`` ``(N, S)``
+  the sender of each slot.
+
+The arithmetic is the agents' own, term by term and in their order (the neighbour sum starts at 0.0 and adds
+``a_ij (q_i - q_j)`` slot by slot), so the engine's results are those of numpy on the same values, bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numba
+import numpy as np
+
+__all__ = ["arrive", "drain", "in_use", "neighbour_sums", "post", "store"]
+
+
+def _jit(fn: Callable[..., Any]) -> Any:
+    """Compiled on first use, cached on disk (next to this file, else in the user's cache directory)."""
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # no writable cache location: compile in every process instead
+        return numba.njit(nogil=True)(fn)
+
+
+@_jit
+def arrive(k: int, t: np.ndarray, max_age: float, held: np.ndarray, values: np.ndarray, pending: np.ndarray,
+           counts: np.ndarray, history: np.ndarray, src: np.ndarray, alive: np.ndarray,
+           ages: np.ndarray) -> None:  # pragma: no cover
+    """Take the copies used at tick ``k``: kept where newer than the value held (else stale); then, with
+    ``max_age >= 0``, drop values older than ``max_age`` (s); ``ages`` gets ``held``. A receiver no longer
+    ``alive`` ``(B, N)`` (it diverged) takes nothing."""
+    ring, depth = pending.shape[0], history.shape[0]
+    row = k % ring
+    n_b, n_i, n_s = held.shape
+    per_run = history.shape[1] > 1
+    for b in range(n_b):
+        hb = b if per_run else 0
+        for i in range(n_i):
+            for s in range(n_s):
+                p = pending[row, b, i, s]
+                if p >= 0:
+                    pending[row, b, i, s] = -1
+                    if not alive[b, i]:
+                        pass
+                    elif p > held[b, i, s]:
+                        counts[0, b, i, s] += 1
+                        held[b, i, s] = p
+                        h, j = p % depth, src[i, s]
+                        for f in range(values.shape[0]):
+                            for d in range(values.shape[4]):
+                                values[f, b, i, s, d] = history[h, hb, j, f, d]
+                    else:
+                        counts[1, b, i, s] += 1
+                if max_age >= 0 and held[b, i, s] >= 0 and t[k] - t[held[b, i, s]] > max_age:
+                    counts[3, b, i, s] += 1
+                    held[b, i, s] = -1
+                ages[b, i, s] = held[b, i, s]
+
+
+@_jit
+def drain(k: int, held: np.ndarray, values: np.ndarray, pending: np.ndarray, counts: np.ndarray,
+          history: np.ndarray, src: np.ndarray, alive: np.ndarray) -> None:  # pragma: no cover
+    """After the last tick ``k - 1``: take every copy still in flight; one replacing a copy no tick used counts
+    as overwritten."""
+    unused = np.zeros(held.shape, dtype=np.bool_)
+    ages = np.empty(held.shape, dtype=np.int32)
+    t = np.zeros(1)
+    for j in range(k, k + pending.shape[0]):
+        before = counts[0].copy()
+        arrive(j, t, -1.0, held, values, pending, counts, history, src, alive, ages)
+        newer = counts[0] > before
+        counts[2] += newer & unused
+        unused |= newer
+
+
+@_jit
+def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
+         counts: np.ndarray) -> None:  # pragma: no cover
+    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later; one replacing a copy
+    pending for the same tick counts as overwritten (the newer is kept)."""
+    ring = pending.shape[0]
+    n_b, n_i, n_s = delivered.shape
+    for b in range(n_b):
+        for i in range(n_i):
+            for s in range(n_s):
+                if delivered[b, i, s]:
+                    row = (k + after[b, i, s]) % ring
+                    if pending[row, b, i, s] >= 0:
+                        counts[2, b, i, s] += 1
+                    pending[row, b, i, s] = k
+
+
+@_jit
+def store(k: int, fields: tuple, history: np.ndarray) -> None:  # pragma: no cover
+    """The senders' values of tick ``k`` (``fields``: one ``(B, N, dim)`` array per field) into ``history``."""
+    row = k % history.shape[0]
+    for f in range(len(fields)):
+        q = fields[f]
+        for b in range(q.shape[0]):
+            for n in range(q.shape[1]):
+                for d in range(q.shape[2]):
+                    history[row, b, n, f, d] = q[b, n, d]
+
+
+@_jit
+def in_use(held: np.ndarray, valid: np.ndarray, weight: np.ndarray, leader_held: np.ndarray,
+           leader_valid: np.ndarray, leader_weight: np.ndarray, leader_values: np.ndarray,
+           signal_field: np.ndarray) -> tuple:  # pragma: no cover
+    """What a tick uses: ``(heard, degree, leader, b)``.
+
+    ``heard`` ``(B, N, S)``: a neighbour's value is held (padding slots count as heard, with weight 0);
+    ``degree`` ``(B, N, 1)``: ``sum_j a_ij`` over the neighbours heard, in slot order; ``leader``
+    ``(len(signal_field), B, N, dim)``: the leader value of each signal where the leader is heard, else 0
+    (``signal_field[g]``: the mailbox field of signal ``g``, -1 for one the algorithm does not receive);
+    ``b`` ``(B, N, 1)``: ``b_i`` where the leader is heard, else 0."""
+    n_b, n_i, n_s = held.shape
+    dim = leader_values.shape[4]
+    heard = np.empty((n_b, n_i, n_s), dtype=np.bool_)
+    degree = np.empty((n_b, n_i, 1))
+    leader = np.zeros((signal_field.shape[0], n_b, n_i, dim))
+    b_in = np.empty((n_b, n_i, 1))
+    for b in range(n_b):
+        for i in range(n_i):
+            acc = 0.0
+            for s in range(n_s):
+                h = held[b, i, s] >= 0 or not valid[i, s]
+                heard[b, i, s] = h
+                acc = acc + (weight[i, s] if h else 0.0)
+            degree[b, i, 0] = acc
+            on = leader_held[b, i, 0] >= 0 and leader_valid[i, 0]
+            b_in[b, i, 0] = leader_weight[i, 0] if on else 0.0
+            if on:
+                for g in range(signal_field.shape[0]):
+                    f = signal_field[g]
+                    if f >= 0:
+                        for d in range(dim):
+                            leader[g, b, i, d] = leader_values[f, b, i, 0, d]
+    return heard, degree, leader, b_in
+
+
+@_jit
+def neighbour_sums(fields: tuple, values: np.ndarray, heard: np.ndarray,
+                   weight: np.ndarray) -> np.ndarray:  # pragma: no cover
+    """``sum_j a_ij (q_i - q_j)`` over the neighbours heard, per field: ``(F, B, N, dim)``; ``fields`` holds
+    each ``q_i`` ``(B, N, dim)``, ``values`` the neighbours' ``q_j``."""
+    n_f = len(fields)
+    n_b, n_i, n_s = heard.shape
+    dim = values.shape[4]
+    out = np.empty((n_f, n_b, n_i, dim))
+    for f in range(n_f):
+        q = fields[f]
+        for b in range(n_b):
+            for i in range(n_i):
+                for d in range(dim):
+                    acc = 0.0
+                    for s in range(n_s):
+                        term = weight[i, s] * (q[b, i, d] - values[f, b, i, s, d])
+                        acc = acc + (term if heard[b, i, s] else 0.0)
+                    out[f, b, i, d] = acc
+    return out
