@@ -4,11 +4,13 @@ Only bookkeeping lives here — mailboxes, the neighbour sums, the leader values
 stays in the plug-ins, evaluated on arrays by numpy. Arrays (``B`` runs, ``N`` receivers, ``S`` slots, ``F``
 fields, ``dim`` components):
 
-- a mailbox: ``held`` ``(B, N, S)`` the sender's tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``,
-  ``pending`` ``(R, B, N, S)`` the sender's tick of the copy used at tick ``j`` in row ``j % R`` (-1: none),
-  ``counts`` ``(4, B, N, S)``: received, stale, overwritten, expired;
-- the senders' values by tick, ``history`` ``(H, B or 1, senders, F, dim)``, row ``tick % H``; ``src`` ``(N, S)``
-  the sender of each slot.
+- a mailbox, the tuple ``(held, values, pending, counts, history, src)``: ``held`` ``(B, N, S)`` the sender's
+  tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``, ``pending`` ``(R, B, N, S)`` the sender's
+  tick of the copy used at tick ``j`` in row ``j % R`` (-1: none), ``counts`` ``(4, B, N, S)``: received, stale,
+  overwritten, expired; ``history`` ``(H, B or 1, senders, F, dim)`` the senders' values by tick, row
+  ``tick % H``; ``src`` ``(N, S)`` the sender of each slot.
+
+One call per tick and direction (:func:`receive`, :func:`send`): a call costs more than its loops at these sizes.
 
 The arithmetic is the agents' own, term by term and in their order (the neighbour sum starts at 0.0 and adds
 ``a_ij (q_i - q_j)`` slot by slot), so the engine's results are those of numpy on the same values, bit for bit.
@@ -22,7 +24,7 @@ from typing import Any
 import numba
 import numpy as np
 
-__all__ = ["arrive", "drain", "in_use", "neighbour_sums", "post", "store"]
+__all__ = ["drain", "neighbour_sums", "post", "receive", "record", "send"]
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -34,14 +36,25 @@ def _jit(fn: Callable[..., Any]) -> Any:
 
 
 @_jit
-def arrive(k: int, t: np.ndarray, max_age: float, held: np.ndarray, values: np.ndarray, pending: np.ndarray,
-           counts: np.ndarray, history: np.ndarray, src: np.ndarray, alive: np.ndarray,
-           ages: np.ndarray) -> None:  # pragma: no cover
+def _row(k: int, base: int, tick: int, size: int) -> int:  # pragma: no cover
+    """``tick % size`` for a tick near ``k`` (``base = k % size``), without a division per link."""
+    row = base - (k - tick)
+    while row < 0:
+        row += size
+    while row >= size:
+        row -= size
+    return row
+
+
+@_jit
+def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray,
+            ages: np.ndarray) -> None:  # pragma: no cover
     """Take the copies used at tick ``k``: kept where newer than the value held (else stale); then, with
     ``max_age >= 0``, drop values older than ``max_age`` (s); ``ages`` gets ``held``. A receiver no longer
     ``alive`` ``(B, N)`` (it diverged) takes nothing."""
+    held, values, pending, counts, history, src = box
     ring, depth = pending.shape[0], history.shape[0]
-    row = k % ring
+    row, base = k % ring, k % depth
     n_b, n_i, n_s = held.shape
     per_run = history.shape[1] > 1
     for b in range(n_b):
@@ -56,7 +69,7 @@ def arrive(k: int, t: np.ndarray, max_age: float, held: np.ndarray, values: np.n
                     elif p > held[b, i, s]:
                         counts[0, b, i, s] += 1
                         held[b, i, s] = p
-                        h, j = p % depth, src[i, s]
+                        h, j = _row(k, base, p, depth), src[i, s]
                         for f in range(values.shape[0]):
                             for d in range(values.shape[4]):
                                 values[f, b, i, s, d] = history[h, hb, j, f, d]
@@ -69,66 +82,25 @@ def arrive(k: int, t: np.ndarray, max_age: float, held: np.ndarray, values: np.n
 
 
 @_jit
-def drain(k: int, held: np.ndarray, values: np.ndarray, pending: np.ndarray, counts: np.ndarray,
-          history: np.ndarray, src: np.ndarray, alive: np.ndarray) -> None:  # pragma: no cover
-    """After the last tick ``k - 1``: take every copy still in flight; one replacing a copy no tick used counts
-    as overwritten."""
-    unused = np.zeros(held.shape, dtype=np.bool_)
-    ages = np.empty(held.shape, dtype=np.int32)
-    t = np.zeros(1)
-    for j in range(k, k + pending.shape[0]):
-        before = counts[0].copy()
-        arrive(j, t, -1.0, held, values, pending, counts, history, src, alive, ages)
-        newer = counts[0] > before
-        counts[2] += newer & unused
-        unused |= newer
-
-
-@_jit
-def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
-         counts: np.ndarray) -> None:  # pragma: no cover
-    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later; one replacing a copy
-    pending for the same tick counts as overwritten (the newer is kept)."""
-    ring = pending.shape[0]
-    n_b, n_i, n_s = delivered.shape
-    for b in range(n_b):
-        for i in range(n_i):
-            for s in range(n_s):
-                if delivered[b, i, s]:
-                    row = (k + after[b, i, s]) % ring
-                    if pending[row, b, i, s] >= 0:
-                        counts[2, b, i, s] += 1
-                    pending[row, b, i, s] = k
-
-
-@_jit
-def store(k: int, fields: tuple, history: np.ndarray) -> None:  # pragma: no cover
-    """The senders' values of tick ``k`` (``fields``: one ``(B, N, dim)`` array per field) into ``history``."""
-    row = k % history.shape[0]
-    for f in range(len(fields)):
-        q = fields[f]
-        for b in range(q.shape[0]):
-            for n in range(q.shape[1]):
-                for d in range(q.shape[2]):
-                    history[row, b, n, f, d] = q[b, n, d]
-
-
-@_jit
-def in_use(held: np.ndarray, valid: np.ndarray, weight: np.ndarray, leader_held: np.ndarray,
-           leader_valid: np.ndarray, leader_weight: np.ndarray, leader_values: np.ndarray,
-           signal_field: np.ndarray) -> tuple:  # pragma: no cover
-    """What a tick uses: ``(heard, degree, leader, b)``.
+def receive(k: int, t: np.ndarray, max_age: float, alive: np.ndarray, followers: tuple, follower_ages: np.ndarray,
+            valid: np.ndarray, weight: np.ndarray, leader: tuple, leader_ages: np.ndarray, leader_valid: np.ndarray,
+            leader_weight: np.ndarray, signal_field: np.ndarray) -> tuple:  # pragma: no cover
+    """Both mailboxes take the copies used at tick ``k`` (:func:`_arrive`); returns what the tick uses:
+    ``(heard, degree, leader values, b)``.
 
     ``heard`` ``(B, N, S)``: a neighbour's value is held (padding slots count as heard, with weight 0);
-    ``degree`` ``(B, N, 1)``: ``sum_j a_ij`` over the neighbours heard, in slot order; ``leader``
-    ``(len(signal_field), B, N, dim)``: the leader value of each signal where the leader is heard, else 0
+    ``degree`` ``(B, N, 1)``: ``sum_j a_ij`` over the neighbours heard, in slot order; the leader values
+    ``(len(signal_field), B, N, dim)``: each signal's value where the leader is heard, else 0
     (``signal_field[g]``: the mailbox field of signal ``g``, -1 for one the algorithm does not receive);
     ``b`` ``(B, N, 1)``: ``b_i`` where the leader is heard, else 0."""
+    _arrive(k, t, max_age, followers, alive, follower_ages)
+    _arrive(k, t, max_age, leader, alive, leader_ages)
+    held, leader_held, leader_values = followers[0], leader[0], leader[1]
     n_b, n_i, n_s = held.shape
     dim = leader_values.shape[4]
     heard = np.empty((n_b, n_i, n_s), dtype=np.bool_)
     degree = np.empty((n_b, n_i, 1))
-    leader = np.zeros((signal_field.shape[0], n_b, n_i, dim))
+    lead = np.zeros((signal_field.shape[0], n_b, n_i, dim))
     b_in = np.empty((n_b, n_i, 1))
     for b in range(n_b):
         for i in range(n_i):
@@ -145,8 +117,70 @@ def in_use(held: np.ndarray, valid: np.ndarray, weight: np.ndarray, leader_held:
                     f = signal_field[g]
                     if f >= 0:
                         for d in range(dim):
-                            leader[g, b, i, d] = leader_values[f, b, i, 0, d]
-    return heard, degree, leader, b_in
+                            lead[g, b, i, d] = leader_values[f, b, i, 0, d]
+    return heard, degree, lead, b_in
+
+
+@_jit
+def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
+    """After the last tick ``k - 1``: take every copy still in flight; one replacing a copy no tick used counts
+    as overwritten."""
+    held, counts, ring = box[0], box[3], box[2].shape[0]
+    unused = np.zeros(held.shape, dtype=np.bool_)
+    ages = np.empty(held.shape, dtype=np.int32)
+    t = np.zeros(1)
+    for j in range(k, k + ring):
+        before = counts[0].copy()
+        _arrive(j, t, -1.0, box, alive, ages)
+        newer = counts[0] > before
+        counts[2] += newer & unused
+        unused |= newer
+
+
+@_jit
+def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
+         counts: np.ndarray) -> None:  # pragma: no cover
+    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later; one replacing a copy
+    pending for the same tick counts as overwritten (the newer is kept)."""
+    ring = pending.shape[0]
+    base = k % ring
+    n_b, n_i, n_s = delivered.shape
+    for b in range(n_b):
+        for i in range(n_i):
+            for s in range(n_s):
+                if delivered[b, i, s]:
+                    row = _row(k, base, k + after[b, i, s], ring)
+                    if pending[row, b, i, s] >= 0:
+                        counts[2, b, i, s] += 1
+                    pending[row, b, i, s] = k
+
+
+@_jit
+def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
+         counts: np.ndarray, leader_delivered: np.ndarray, leader_after: np.ndarray, leader_pending: np.ndarray,
+         leader_counts: np.ndarray) -> None:  # pragma: no cover
+    """The messages of tick ``k``: the followers' values (``fields``: one ``(B, N, dim)`` array per field) into
+    their ``history``, and the copies of both kinds of links posted (:func:`post`)."""
+    row = k % history.shape[0]
+    for f in range(len(fields)):
+        q = fields[f]
+        for b in range(q.shape[0]):
+            for n in range(q.shape[1]):
+                for d in range(q.shape[2]):
+                    history[row, b, n, f, d] = q[b, n, d]
+    post(k, delivered, after, pending, counts)
+    post(k, leader_delivered, leader_after, leader_pending, leader_counts)
+
+
+@_jit
+def record(j: int, signals: tuple, out: np.ndarray) -> None:  # pragma: no cover
+    """Row ``j`` of the recorded signals ``out`` ``(signals, rows, B, N, dim)``."""
+    for g in range(len(signals)):
+        q = signals[g]
+        for b in range(q.shape[0]):
+            for n in range(q.shape[1]):
+                for d in range(q.shape[2]):
+                    out[g, j, b, n, d] = q[b, n, d]
 
 
 @_jit

@@ -201,8 +201,9 @@ class LinkDraws:
         shape = (size, *self.valid.shape)
         sending = np.broadcast_to(self.valid if alive is None else self.valid & alive, shape)
         self.counts["offered"] += size * sending[0]
-        plan = _Plan(k0, k0 + size, sending, np.ascontiguousarray(sending), self.fixed_after)
+        plan = _Plan(k0, k0 + size, sending, sending, self.fixed_after)
         if not (self.random_delay or self.lossy or self.dups or self.windows):
+            plan.delivered = np.ascontiguousarray(sending)  # the compiled loops take C arrays
             return plan
         u, z = self._draws(size)
         if self.random_delay:
@@ -254,7 +255,9 @@ class _Plan:
 
 
 class Mailbox:
-    """Latest value per link ``(B, N, S)`` of ``fields``, and the pending copies (:mod:`._kernels` has the layout).
+    """Latest value per link ``(B, N, S)`` of ``fields``, and the pending copies (:mod:`._kernels` has the layout
+    and the loops that take and post copies; copies used at a tick arrive after the previous tick read the mailbox,
+    so none is overwritten before use during the run, only the ones drained after the last tick).
 
     A pending copy is its sender's tick only; its values are read when it arrives from ``history``, the senders'
     values by tick (a ring the engine writes every tick, or the leader's whole track)."""
@@ -277,22 +280,12 @@ class Mailbox:
     def heard(self) -> np.ndarray:
         return self.held >= 0
 
-    def arrive(self, k: int, t: np.ndarray, max_age: float | None, alive: np.ndarray, ages: np.ndarray) -> None:
-        """Take the copies used at tick ``k`` (kept where newer than the value held), drop values older than
-        ``max_age`` (``runtime.max_age``: not heard until a newer copy arrives); ``ages`` gets what is held. A
-        receiver no longer ``alive`` ``(B, N)`` takes nothing (a diverged agent's process has stopped).
-
-        Copies used at a tick arrive after the previous tick read the mailbox, so none is overwritten before use
-        during the run, only the ones drained after the last tick."""
-        _kernels.arrive(k, t, -1.0 if max_age is None else max_age, self.held, self.values, self.pending,
-                        self.counts, self.history, self.src, alive, ages)
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """``(held, values, pending, counts, history, src)``: the mailbox as :mod:`._kernels` takes it."""
+        return self.held, self.values, self.pending, self.counts, self.history, self.src
 
     def drain(self, k: int, alive: np.ndarray) -> None:
         """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs
         dry); a copy replacing one no tick used counts as ``overwritten``."""
-        _kernels.drain(k, self.held, self.values, self.pending, self.counts, self.history, self.src, alive)
-
-    def post(self, k: int, delivered: np.ndarray, after: np.ndarray) -> None:
-        """Copies sent at tick ``k`` on the ``delivered`` links ``(B, N, S)``, used ``after`` ticks later; their
-        values are the senders' ``history`` at ``k``."""
-        _kernels.post(k, delivered, after, self.pending, self.counts)
+        _kernels.drain(k, self.arrays, alive)

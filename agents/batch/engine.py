@@ -13,8 +13,9 @@ Every follower of every run ticks on the shared grid ``t_k = k / rate`` and does
 4. stops an agent whose ``u`` is not finite (it sends nothing more, its records end), and sends the shared fields
    to every neighbour through the link faults.
 
-The leader is the real :class:`~lftrack.agents.runtime.agent.LeaderCore` (one for the batch: it hears nobody, so
-faults cannot change it). A message costs one tick at least (the one-tick staleness of real agents).
+The leader is :class:`~lftrack.agents.runtime.agent.LeaderCore`'s Euler recursion on all ticks at once (one for
+the batch: it hears nobody, so faults cannot change it). A message costs one tick at least (the one-tick
+staleness of real agents).
 
 What cannot be batched (:func:`unbatchable`): tick jitter, clock offsets, crashes, different tick rates, and
 algorithms with ``refresh`` or ``neighbour_view`` (per-sender views): those run on the agent runner.
@@ -23,6 +24,7 @@ algorithms with ``refresh`` or ``neighbour_view`` (per-sender views): those run 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +34,7 @@ from lftrack.agents.batch._links import LinkDraws, LinkSet, Mailbox
 from lftrack.agents.core.algorithm import LEADER_SIGNALS
 from lftrack.agents.core.discrete import Step
 from lftrack.agents.core.params import Params
-from lftrack.agents.runtime.agent import LeaderCore
+from lftrack.agents.runtime.agent import DivergedError
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import FaultModel
 
@@ -113,19 +115,16 @@ def leader_links(scenario: Scenario) -> LinkSet:
 
 
 def leader_track(scenario: Scenario, t: np.ndarray) -> dict[str, np.ndarray]:
-    """What the real :class:`LeaderCore` sends and records at every tick ``t``: ``{field: (K, dim)}``.
+    """What the leader sends and records at every tick ``t``: ``{field: (K, dim)}``, as :class:`LeaderCore`
+    (one Euler step per tick: :meth:`~lftrack.agents.core.leader.LeaderModel.euler_track`).
 
     The same for every run of a scenario (the leader hears nobody); compute it once per sweep."""
-    g, alg = scenario.graph, scenario.algorithm
-    core = LeaderCore("batch", scenario.leader, alg.leader_fields, dict(zip(g.ids, g.b, strict=True)),
-                      period=1.0 / scenario.runtime.rate_of("leader"))
-    names = tuple(dict.fromkeys((*alg.leader_fields, "x0", "v0", "u0")))
-    out = {q: np.zeros((t.size, scenario.dim)) for q in names}
-    for k, now in enumerate(t.tolist()):
-        last = core.step(now)  # the tick without its messages
-        for q in names:
-            out[q][k] = last[q]
-    return out
+    alg = scenario.algorithm
+    track = scenario.leader.euler_track(t, with_du0="du0" in alg.leader_fields)
+    bad = ~np.isfinite(sum(v.sum(axis=1) for v in track.values()))
+    if bad.any():
+        raise DivergedError(f"leader: non-finite state at t = {t[np.argmax(bad)]:g}")
+    return track
 
 
 def _batched_params(p: Params) -> Params:
@@ -171,11 +170,12 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
                                np.ascontiguousarray(lead_history), ll.src)}
     fbox, lbox = boxes["followers"], boxes["leader"]
     signal_field = np.array([alg.leader_fields.index(q) if q in alg.leader_fields else -1 for q in LEADER_SIGNALS])
-    max_age = rt.max_age
+    max_age = -1.0 if rt.max_age is None else rt.max_age
+    f_arrays, l_arrays = fbox.arrays, lbox.arrays
     state = {k: np.broadcast_to(v, (B, N, dim)).copy()
              for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()}
-    recorded = {name: np.empty((rec.size, B, N, dim)) for name in alg.recorded}  # every row is written
-    lead_rec = {name: np.zeros((rec.size, dim)) for name in ("x0", "v0", "u0")}
+    record = np.empty((len(alg.recorded), rec.size, B, N, dim))  # every row is written
+    recorded = dict(zip(alg.recorded, record, strict=True))
     ages = {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()}  # written every tick
     alive = np.ones((B, N), dtype=bool)
     died = np.full((B, N), K)
@@ -189,10 +189,9 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
             lead, b_in, nbr, degree, obs, ds = held
             state = alg.advance(state, obs, nbr, lead, b_in, p, Step(now - t[k - 1], degree), ds=ds,
                                 implicit=implicit)
-        for name, box in boxes.items():
-            box.arrive(k, t, max_age, alive, ages[name][k])
-        heard_f, degree, lead, b_new = _kernels.in_use(fbox.held, f_valid, f_weight, lbox.held, l_valid, l_weight,
-                                                       lbox.values, signal_field)
+        heard_f, degree, lead, b_new = _kernels.receive(k, t, max_age, alive, f_arrays, ages["followers"][k], f_valid,
+                                                        f_weight, l_arrays, ages["leader"][k], l_valid, l_weight,
+                                                        signal_field)
         lead_new = dict(zip(LEADER_SIGNALS, lead, strict=True))
         if held is not None and alg.rebase is not None:
             changed = held[1] != b_new
@@ -200,7 +199,7 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
                 moved = alg.rebase(state, held[0], held[1], lead_new, b_new, p)
                 state = {q: np.where(changed, moved[q], v) for q, v in state.items()}
         obs = alg.observe(state, lead_new, b_new, p)
-        shared = tuple(obs[q] for q in alg.shared)
+        shared = _c_arrays(obs[q] for q in alg.shared)
         nbr = dict(zip(alg.shared, _kernels.neighbour_sums(shared, fbox.values, heard_f, f_weight), strict=True))
         ds, u = alg.rhs(state, obs, nbr, lead_new, b_new, p)
         if not np.isfinite(u.sum()):
@@ -212,26 +211,30 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
         held = (lead_new, b_new, nbr, degree, obs, ds)
         if slot_of[k] >= 0:
             j = slot_of[k]
-            last = {**obs, "u": u}
-            for name in alg.recorded:
-                value = last[name] if name in last else state[name]
-                recorded[name][j] = value if everybody_alive else np.where(alive[..., None], value, np.nan)
-            for name in lead_rec:
-                lead_rec[name][j] = track[name][k]
+            last = {**state, **obs, "u": u}
+            signals = _c_arrays(last[name] for name in alg.recorded)
+            if everybody_alive:
+                _kernels.record(j, signals, record)
+            else:
+                for name, value in zip(alg.recorded, signals, strict=True):
+                    recorded[name][j] = np.where(alive[..., None], value, np.nan)
         # the messages of this tick: the followers' values go into the ring their copies are read from
-        _kernels.store(k, shared, fbox.history)
-        _post(fbox, faults["followers"], k, t, None if everybody_alive else alive[:, fl.src])
-        _post(lbox, faults["leader"], k, t, None)
+        f_sent, f_after, f_dup = faults["followers"].plan(k, t, None if everybody_alive else alive[:, fl.src])
+        l_sent, l_after, l_dup = faults["leader"].plan(k, t, None)
+        _kernels.send(k, shared, fbox.history, f_sent, f_after, fbox.pending, fbox.counts, l_sent, l_after,
+                      lbox.pending, lbox.counts)
+        for box, dup in ((fbox, f_dup), (lbox, l_dup)):
+            if dup is not None:  # the second copies, with their own delays
+                _kernels.post(k, dup > 0, dup, box.pending, box.counts)
     for box in boxes.values():
         box.drain(K, alive)
     counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
               for name in ("offered", "lost", "partitioned", "duplicated")}
     sent = faults["followers"].counts["offered"]  # every message a live follower published, per link
+    lead_rec = {name: track[name][rec] for name in ("x0", "v0", "u0")}
     return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
 
 
-def _post(box: Mailbox, lf: LinkDraws, k: int, t: np.ndarray, alive: np.ndarray | None) -> None:
-    delivered, after, after2 = lf.plan(k, t, alive)
-    box.post(k, delivered, after)
-    if after2 is not None:
-        box.post(k, after2 > 0, after2)
+def _c_arrays(arrays: Iterable[np.ndarray]) -> tuple[np.ndarray, ...]:
+    """C-contiguous float arrays, as the compiled loops take them (a no-op for what numpy's arithmetic returns)."""
+    return tuple(np.ascontiguousarray(a, dtype=float) for a in arrays)

@@ -58,6 +58,22 @@ class LeaderModel:
         """``u0`` at many times at once, shape ``(len(times), dim)``."""
         return np.stack([np.asarray(p.value(times), dtype=float) for p in self.profiles], axis=-1)
 
+    def euler_track(self, t: np.ndarray, *, with_du0: bool = False) -> dict[str, np.ndarray]:
+        """:meth:`view` at every tick ``t`` ``(K,)`` of a leader taking one explicit Euler step per tick, as an
+        agent's leader core does on time: ``s_k = s_{k-1} + (t_k - t_{k-1}) rhs(s_{k-1}, u0(t_{k-1}))``.
+
+        All ticks at once: the steps are summed in order (``cumsum``), one pass per state level (``v`` before
+        the ``x`` it drives), so each value is the same sum of the same terms. Shapes ``(K, dim)``."""
+        u0 = self.u0_table(t)
+        h = np.diff(t)[:, None]
+        start = self.initial_state()
+        s = {q: np.broadcast_to(v, u0.shape) for q, v in start.items()}
+        for _ in range(self.order):  # rhs is triangular: pass j gets the j-th state level right
+            rate = self.rhs(s, u0)
+            s = {q: np.cumsum(np.concatenate([start[q][None], h * rate[q][:-1]]), axis=0) for q in start}
+        du0 = np.stack([np.asarray(p.rate(t), dtype=float) for p in self.profiles], axis=-1) if with_du0 else None
+        return self.view(s, u0, du0)
+
     def rhs(self, s: Mapping[str, np.ndarray], u0: np.ndarray) -> dict[str, np.ndarray]:
         """Leader dynamics driven by its input ``u0`` (shape ``(dim,)``)."""
         return {"x": u0} if self.order == 1 else {"x": s["v"], "v": u0}

@@ -14,6 +14,8 @@ from lftrack import scenarios
 from lftrack.agents.batch import analyse_runs, simulate_batch, unbatchable
 from lftrack.agents.batch._analysis import network_of, series_of
 from lftrack.agents.batch._links import _BLOCK
+from lftrack.agents.batch.engine import leader_track, ticks_of
+from lftrack.agents.runtime.agent import LeaderCore
 from lftrack.agents.runtime.results import merge_run, network_statistics
 from lftrack.agents.runtime.virtual import simulate_virtual, summarize
 from lftrack.scenarios import Scenario
@@ -82,6 +84,20 @@ def test_recorded_states_are_those_of_the_agent_runner(case: str) -> None:
         b = net_batch["agents"][agent]
         for key in ("ticks", "received", "stale", "overwritten", "expired", "message_age_s", "on_time_fraction"):
             assert b[key] == a[key], (agent, key)
+
+
+@pytest.mark.parametrize("name", scenarios.shipped())
+def test_the_leader_track_is_what_the_leader_core_sends(name: str) -> None:
+    sc = scenarios.load(name)
+    t = ticks_of(sc, 20.0)
+    core = LeaderCore("batch", sc.leader, (*sc.algorithm.leader_fields, "du0"), {"f1": 1.0},
+                      period=1.0 / sc.runtime.rate_of("leader"))
+    steps = [dict(core.step(now)) for now in t.tolist()]
+    track = leader_track(dataclasses.replace(sc, algorithm=dataclasses.replace(
+        sc.algorithm, leader_fields=(*sc.algorithm.leader_fields, "du0"))), t)
+    assert np.ptp(track["x0"]) > 0.1
+    for q in ("x0", "v0", "u0", "du0"):
+        np.testing.assert_array_equal(track[q], np.array([s[q] for s in steps]), err_msg=f"{name} {q}")
 
 
 def test_the_metrics_are_those_of_the_agent_runner() -> None:
