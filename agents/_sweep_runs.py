@@ -89,6 +89,9 @@ def run_tasks(scenario: Scenario, tasks: list[Task], *, engine: str, jobs: int, 
             rows = _batch_part(scenario, tasks, duration, ideal, baseline)
             progress(len(rows))
             return rows
+        from lftrack.agents.batch.engine import warm_up
+
+        warm_up(scenario)  # the workers load the compiled loops from the disk cache instead of compiling them
         with ProcessPoolExecutor(len(parts), mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_batch_part, scenario, part, duration, ideal, baseline) for part in parts]
             with _cancelled_on_interrupt(pool):

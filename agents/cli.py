@@ -160,6 +160,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if why:
             print(f"lftrack run: the batched engine cannot run {scenario.name} ({', '.join(why)}); "
                   "falling back to the agent runner", file=sys.stderr)
+        else:
+            _compile_notice("run")
     if args.virtual and args.engine == "batch" and not why:
         metrics = run_batch_to_dir(scenario, out, seed=args.seed, duration=args.duration)
     elif args.virtual:
@@ -215,6 +217,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0 if result.exact else 1
 
 
+def _compile_notice(command: str) -> None:
+    from lftrack.agents.batch._kernels import cached
+
+    if not cached():
+        print(f"lftrack {command}: compiling the batched engine's loops (the first use on this machine, ~10-20 s; "
+              "then they load from a cache)", file=sys.stderr)
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack import scenarios
     from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
@@ -228,6 +238,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     grid_variants = variants(scenario, params=args.param or [], algorithms=algorithms, rates=args.rate or [])
     name = scenario.name + (f"-{algorithms[0]}" if len(algorithms) == 1 else "")
     out = Path(args.out) if args.out else default_out_dir(name, "sweep")
+    if args.engine != "agents":
+        _compile_notice("sweep")
     try:
         table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out,
                       duration=args.duration, engine=args.engine, variants=grid_variants)

@@ -18,13 +18,14 @@ The arithmetic is the agents' own, term by term and in their order (the neighbou
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
 import numba
 import numpy as np
 
-__all__ = ["drain", "neighbour_sums", "post", "receive", "record", "send"]
+__all__ = ["cached", "drain", "neighbour_sums", "post", "receive", "record", "send"]
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -203,3 +204,13 @@ def neighbour_sums(fields: tuple, values: np.ndarray, heard: np.ndarray,
                         acc = acc + (term if heard[b, i, s] else 0.0)
                     out[f, b, i, d] = acc
     return out
+
+
+def cached() -> bool:
+    """Whether the loops were compiled on this machine before (their disk cache exists): else the first batched
+    run compiles them (~10-20 s). Best effort: False when numba keeps no cache here."""
+    try:
+        return all(os.path.exists(k._cache._cache_file._index_path)
+                   for k in (receive, drain, post, send, record, neighbour_sums))
+    except AttributeError:  # caching off (no writable location), or numba's internals moved
+        return False

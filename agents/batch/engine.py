@@ -38,7 +38,7 @@ from lftrack.agents.runtime.agent import DivergedError
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import FaultModel
 
-__all__ = ["BatchRuns", "leader_track", "simulate_batch", "ticks_of", "unbatchable"]
+__all__ = ["BatchRuns", "leader_track", "simulate_batch", "ticks_of", "unbatchable", "warm_up"]
 
 
 def unbatchable(scenario: Scenario, models: list[FaultModel] | None = None) -> list[str]:
@@ -143,6 +143,13 @@ def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int
         raise ValueError(f"{scenario.name} cannot run on the batched engine ({', '.join(why)}); use the agent runner")
     with np.errstate(all="ignore"):  # a diverging run overflows: its agents stop, as in the agent runner
         return _simulate(scenario, models, seeds, duration, grid, leader)
+
+
+def warm_up(scenario: Scenario) -> None:
+    """Compile (or load from the disk cache) the loops a batch of ``scenario`` runs: a few ticks of one run.
+    Before starting worker processes, so that they load the loops instead of each compiling them."""
+    t = ticks_of(scenario, 0.0)
+    simulate_batch(scenario, [FaultModel()], [0], duration=3 / scenario.runtime.rate_of("leader"), grid=t[:1])
 
 
 def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], duration: float, grid: np.ndarray,

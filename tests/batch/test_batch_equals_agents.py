@@ -175,6 +175,15 @@ def test_bursts_duplicates_and_jitter_have_the_distribution_of_the_agent_runner(
     _same_mean(batch, agents)
 
 
+def test_the_compiled_loops_are_cached_on_disk_once_warmed_up() -> None:
+    # The CLI says when a run is about to compile them (the first use on a machine) from this answer.
+    from lftrack.agents.batch import _kernels
+    from lftrack.agents.batch.engine import warm_up
+
+    warm_up(_load("paper-second-order"))
+    assert _kernels.cached()
+
+
 def test_what_cannot_be_batched_is_named() -> None:
     sc = _load("paper-first-order")
     assert unbatchable(sc) == []
