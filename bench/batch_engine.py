@@ -5,6 +5,8 @@
 
 Measures, on the paper's first-order scenario at 200 Hz (every agent), in this order:
 
+0. the batched engine's compiled loops loaded (``engine.warm_up``): compiled on a machine's first use (~10-20 s,
+   then cached on disk), loaded from the cache after that; printed, not in the table;
 1. the agent runner (``simulate_virtual``: real cores, codec, memory bus) on one run: simulated s per wall s;
 2. the batched engine on the same run (engine only, then with the analysis of ``analyse_run``);
 3. the batched engine on a batch of ``--seeds`` runs (20 ms delay, 10 % Bernoulli loss, one seed each):
@@ -32,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from lftrack import scenarios
-from lftrack.agents.batch import analyse_runs, simulate_batch
+from lftrack.agents.batch import _kernels, analyse_runs, engine, simulate_batch
 from lftrack.agents.runtime.results import merge_run
 from lftrack.agents.runtime.virtual import simulate_virtual
 from lftrack.agents.sweep import sweep
@@ -84,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{what}: wall {wall:.2f} s, cpu {cpu:.2f} s, load {_load()}", file=sys.stderr)
         return out
 
+    was_cached = _kernels.cached()
+    wall, cpu, _ = _timed(lambda: engine.warm_up(sc))
+    print(f"batched engine's loops {'loaded from the disk cache' if was_cached else 'compiled (first use here)'}: "
+          f"wall {wall:.2f} s, cpu {cpu:.2f} s (not in the table)", file=sys.stderr)
     measure("agent runner, 1 run", T, lambda: simulate_virtual(sc, seed=0, duration=T, progress=False))
     measure("batched engine, 1 run (engine)", T,
             lambda: simulate_batch(sc, [FaultModel()], [0], duration=T, grid=grid))
