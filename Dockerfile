@@ -117,6 +117,7 @@ CMD ["--help"]
 
 # Last: the only layers that change with the source. The batched engine's loops are compiled once here (numba's
 # cache in the user's home), so that a batched run in a container does not start by compiling them (~15 s).
+# numba reads a cache only where it may write: run as another user or read-only, a container compiles them again.
 COPY --from=pkg /pkgroot/ /opt/venv/
 RUN lftrack run paper-first-order --virtual --engine batch --duration 0.05 --out /tmp/warm >/dev/null \
  && rm -rf /tmp/warm

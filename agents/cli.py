@@ -225,6 +225,16 @@ def _compile_notice(command: str) -> None:
               "then they load from a cache)", file=sys.stderr)
 
 
+def _sweeps_batched(scenario: Any, grid_variants: list[Any], engine: str) -> bool:
+    """Whether a sweep of ``scenario`` (or of ``grid_variants``) runs anything on the batched engine."""
+    from lftrack.agents._sweep_runs import choose_engine
+
+    try:
+        return any(choose_engine(sc, engine)[0] == "batch" for sc in [v.scenario for v in grid_variants] or [scenario])
+    except ValueError:  # the sweep itself says what is wrong
+        return False
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from lftrack import scenarios
     from lftrack.agents.analysis.metrics import TAIL_WINDOW_S
@@ -238,7 +248,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     grid_variants = variants(scenario, params=args.param or [], algorithms=algorithms, rates=args.rate or [])
     name = scenario.name + (f"-{algorithms[0]}" if len(algorithms) == 1 else "")
     out = Path(args.out) if args.out else default_out_dir(name, "sweep")
-    if args.engine != "agents":
+    if _sweeps_batched(scenario, grid_variants, args.engine):
         _compile_notice("sweep")
     try:
         table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out,

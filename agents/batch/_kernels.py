@@ -4,11 +4,13 @@ Only bookkeeping lives here — mailboxes, the neighbour sums, the leader values
 stays in the plug-ins, evaluated on arrays by numpy. Arrays (``B`` runs, ``N`` receivers, ``S`` slots, ``F``
 fields, ``dim`` components):
 
-- a mailbox, the tuple ``(held, values, pending, counts, history, src)``: ``held`` ``(B, N, S)`` the sender's
-  tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``, ``pending`` ``(R, B, N, S)`` the sender's
-  tick of the copy used at tick ``j`` in row ``j % R`` (-1: none), ``counts`` ``(4, B, N, S)``: received, stale,
-  overwritten, expired; ``history`` ``(H, B or 1, senders, F, dim)`` the senders' values by tick, row
-  ``tick % H``; ``src`` ``(N, S)`` the sender of each slot.
+- a mailbox, the tuple ``(held, values, pending, extra, counts, history, src, sender_alive)``: ``held``
+  ``(B, N, S)`` the sender's tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``, ``pending``
+  ``(R, B, N, S)`` the sender's tick of the copy used at tick ``j`` in row ``j % R`` (-1: none), ``extra``
+  ``(2, R, B, N, S)`` the other copies used at that tick (the same copy again, an older one it replaced),
+  ``counts`` ``(5, B, N, S)``: received, stale, overwritten, expired, closed (dropped in flight: the sender
+  diverged); ``history`` ``(H, B or 1, senders, F, dim)`` the senders' values by tick, row ``tick % H``;
+  ``src`` ``(N, S)`` the sender of each slot, ``sender_alive`` ``(B, senders)``.
 
 One call per tick and direction (:func:`receive`, :func:`send`): a call costs more than its loops at these sizes.
 
@@ -25,7 +27,7 @@ from typing import Any
 import numba
 import numpy as np
 
-__all__ = ["cached", "drain", "neighbour_sums", "post", "receive", "record", "send"]
+__all__ = ["cached", "caching", "drain", "neighbour_sums", "post", "receive", "record", "send"]
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -50,10 +52,12 @@ def _row(k: int, base: int, tick: int, size: int) -> int:  # pragma: no cover
 @_jit
 def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray,
             ages: np.ndarray) -> None:  # pragma: no cover
-    """Take the copies used at tick ``k``: kept where newer than the value held (else stale); then, with
-    ``max_age >= 0``, drop values older than ``max_age`` (s); ``ages`` gets ``held``. A receiver no longer
-    ``alive`` ``(B, N)`` (it diverged) takes nothing."""
-    held, values, pending, counts, history, src = box
+    """Take the copies used at tick ``k``: kept where newer than the value held (else stale; the same copy again
+    is stale, an older one it replaced overwritten); then, with ``max_age >= 0``, drop values older than
+    ``max_age`` (s); ``ages`` gets ``held``. Copies of a sender no longer alive (it diverged) are dropped and
+    counted as closed, as its transport drops what it has in flight; a receiver no longer ``alive`` ``(B, N)``
+    takes and counts nothing else."""
+    held, values, pending, extra, counts, history, src, sender_alive = box
     ring, depth = pending.shape[0], history.shape[0]
     row, base = k % ring, k % depth
     n_b, n_i, n_s = held.shape
@@ -65,18 +69,27 @@ def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray
                 p = pending[row, b, i, s]
                 if p >= 0:
                     pending[row, b, i, s] = -1
-                    if not alive[b, i]:
+                    twins, replaced = extra[0, row, b, i, s], extra[1, row, b, i, s]
+                    extra[0, row, b, i, s] = 0
+                    extra[1, row, b, i, s] = 0
+                    j = src[i, s]
+                    if not sender_alive[b, j]:
+                        counts[4, b, i, s] += 1 + twins + replaced
+                    elif not alive[b, i]:
                         pass
-                    elif p > held[b, i, s]:
-                        counts[0, b, i, s] += 1
-                        held[b, i, s] = p
-                        h, j = _row(k, base, p, depth), src[i, s]
-                        for f in range(values.shape[0]):
-                            for d in range(values.shape[4]):
-                                values[f, b, i, s, d] = history[h, hb, j, f, d]
                     else:
-                        counts[1, b, i, s] += 1
-                if max_age >= 0 and held[b, i, s] >= 0 and t[k] - t[held[b, i, s]] > max_age:
+                        if p > held[b, i, s]:
+                            counts[0, b, i, s] += 1
+                            held[b, i, s] = p
+                            h = _row(k, base, p, depth)
+                            for f in range(values.shape[0]):
+                                for d in range(values.shape[4]):
+                                    values[f, b, i, s, d] = history[h, hb, j, f, d]
+                        else:
+                            counts[1, b, i, s] += 1
+                        counts[1, b, i, s] += twins
+                        counts[2, b, i, s] += replaced
+                if max_age >= 0 and alive[b, i] and held[b, i, s] >= 0 and t[k] - t[held[b, i, s]] > max_age:
                     counts[3, b, i, s] += 1
                     held[b, i, s] = -1
                 ages[b, i, s] = held[b, i, s]
@@ -126,7 +139,7 @@ def receive(k: int, t: np.ndarray, max_age: float, alive: np.ndarray, followers:
 def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
     """After the last tick ``k - 1``: take every copy still in flight; one replacing a copy no tick used counts
     as overwritten."""
-    held, counts, ring = box[0], box[3], box[2].shape[0]
+    held, counts, ring = box[0], box[4], box[2].shape[0]
     unused = np.zeros(held.shape, dtype=np.bool_)
     ages = np.empty(held.shape, dtype=np.int32)
     t = np.zeros(1)
@@ -140,9 +153,10 @@ def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
 
 @_jit
 def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
-         counts: np.ndarray) -> None:  # pragma: no cover
-    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later; one replacing a copy
-    pending for the same tick counts as overwritten (the newer is kept)."""
+         extra: np.ndarray) -> None:  # pragma: no cover
+    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later. Two copies used at the same
+    tick: the newer is kept; the other is counted when they arrive (:func:`_arrive`), as the same copy again (a
+    duplicate: stale) or as an older copy replaced (overwritten, whatever their order of arrival in the tick)."""
     ring = pending.shape[0]
     base = k % ring
     n_b, n_i, n_s = delivered.shape
@@ -151,15 +165,19 @@ def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
             for s in range(n_s):
                 if delivered[b, i, s]:
                     row = _row(k, base, k + after[b, i, s], ring)
-                    if pending[row, b, i, s] >= 0:
-                        counts[2, b, i, s] += 1
-                    pending[row, b, i, s] = k
+                    q = pending[row, b, i, s]
+                    if q == k:
+                        extra[0, row, b, i, s] += 1
+                    else:
+                        if q >= 0:
+                            extra[1, row, b, i, s] += 1
+                        pending[row, b, i, s] = k
 
 
 @_jit
 def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
-         counts: np.ndarray, leader_delivered: np.ndarray, leader_after: np.ndarray, leader_pending: np.ndarray,
-         leader_counts: np.ndarray) -> None:  # pragma: no cover
+         extra: np.ndarray, leader_delivered: np.ndarray, leader_after: np.ndarray, leader_pending: np.ndarray,
+         leader_extra: np.ndarray) -> None:  # pragma: no cover
     """The messages of tick ``k``: the followers' values (``fields``: one ``(B, N, dim)`` array per field) into
     their ``history``, and the copies of both kinds of links posted (:func:`post`)."""
     row = k % history.shape[0]
@@ -169,8 +187,8 @@ def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, afte
             for n in range(q.shape[1]):
                 for d in range(q.shape[2]):
                     history[row, b, n, f, d] = q[b, n, d]
-    post(k, delivered, after, pending, counts)
-    post(k, leader_delivered, leader_after, leader_pending, leader_counts)
+    post(k, delivered, after, pending, extra)
+    post(k, leader_delivered, leader_after, leader_pending, leader_extra)
 
 
 @_jit
@@ -214,3 +232,10 @@ def cached() -> bool:
                    for k in (receive, drain, post, send, record, neighbour_sums))
     except AttributeError:  # caching off (no writable location), or numba's internals moved
         return False
+
+
+def caching() -> bool:
+    """Whether numba keeps the compiled loops on disk here (it found a writable cache directory)."""
+    from numba.core.caching import NullCache
+
+    return getattr(receive, "_cache", None) is not None and not isinstance(receive._cache, NullCache)

@@ -3,8 +3,10 @@
 Links of one kind (follower → follower, or leader → follower) are laid out as ``(B, N, S)``: run ``b``,
 receiver ``i``, slot ``s`` (the ``s``-th sender of ``i``). A :class:`Mailbox` holds the latest value per link
 (``held`` = the sender's tick index, ``-1`` not heard) and a ring of pending deliveries, one entry per
-``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept and the pair counted
-as ``overwritten``, whatever their order of arrival within the tick), walked by the compiled loops of
+``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept; the other counted as
+``stale`` when it is the same copy, else as ``overwritten`` whatever their order of arrival within the tick, where
+the agents count an older copy arriving first as received and overwritten, a newer one first as received and the
+older stale), walked by the compiled loops of
 :mod:`._kernels`; :class:`LinkDraws` decides, a block of ticks at a time (the faults do not depend on the
 agents' values), which links send and after how many ticks the copy is used, with the semantics of
 :class:`~lftrack.transport.faults.FaultInjector`:
@@ -108,7 +110,7 @@ class LinkDraws:
         self.normal = bool((self.family >= 2).any())
         self.max_after = int(use_after(np.array([min(bound, MAX_DELAY_S)]), rate)[0])
         fixed = use_after(np.where(self.valid, self.const, self.const.max(initial=0.0)), rate)
-        self.fixed_after = np.ascontiguousarray(np.broadcast_to(fixed, shape), dtype=np.int64)
+        self.fixed_after = np.array(np.broadcast_to(fixed, shape), dtype=np.int64)  # writable: one compiled form
         self.bad = np.zeros(shape, dtype=bool)
         self._rngs = [np.random.default_rng(s) for s in seeds]
         self.counts = {k: np.zeros(shape, dtype=np.int64) for k in ("offered", "lost", "partitioned", "duplicated")}
@@ -263,18 +265,21 @@ class Mailbox:
     values by tick (a ring the engine writes every tick, or the leader's whole track)."""
 
     def __init__(self, fields: tuple[str, ...], shape: tuple[int, int, int], ring: int, history: np.ndarray,
-                 src: np.ndarray) -> None:
+                 src: np.ndarray, sender_alive: np.ndarray) -> None:
         self.fields, self.ring, self.history = fields, ring, history
         self.src = np.ascontiguousarray(src, dtype=np.int64)
+        self.sender_alive = sender_alive  # (B, senders): the engine clears a sender that diverged, in place
         self.held = np.full(shape, -1, dtype=np.int64)  # sender's tick of the value held, -1 none
         self.values = np.zeros((len(fields), *shape, history.shape[-1]))
         self.pending = np.full((ring, *shape), -1, dtype=np.int64)
-        self.counts = np.zeros((4, *shape), dtype=np.int64)
+        self.extra = np.zeros((2, ring, *shape), dtype=np.int64)
+        self.counts = np.zeros((5, *shape), dtype=np.int64)
 
     received = property(lambda self: self.counts[0])
     stale = property(lambda self: self.counts[1])
     overwritten = property(lambda self: self.counts[2])
     expired = property(lambda self: self.counts[3])
+    closed = property(lambda self: self.counts[4])
 
     @property
     def heard(self) -> np.ndarray:
@@ -282,8 +287,10 @@ class Mailbox:
 
     @property
     def arrays(self) -> tuple[np.ndarray, ...]:
-        """``(held, values, pending, counts, history, src)``: the mailbox as :mod:`._kernels` takes it."""
-        return self.held, self.values, self.pending, self.counts, self.history, self.src
+        """``(held, values, pending, extra, counts, history, src, sender_alive)``: the mailbox as :mod:`._kernels`
+        takes it."""
+        return (self.held, self.values, self.pending, self.extra, self.counts, self.history, self.src,
+                self.sender_alive)
 
     def drain(self, k: int, alive: np.ndarray) -> None:
         """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs

@@ -88,7 +88,7 @@ class BatchRuns:
     boxes: dict[str, Mailbox]  # "followers", "leader"
     links: dict[str, LinkSet]
     ages: dict[str, np.ndarray]  # per mailbox: (K, B, N, S) sender tick held at each tick (-1 none)
-    faults: dict[str, np.ndarray]  # per run (B,): offered, lost, partitioned, duplicated
+    faults: dict[str, np.ndarray]  # per run (B,): offered, lost, partitioned, duplicated, closed
 
 
 def follower_links(scenario: Scenario) -> LinkSet:
@@ -171,10 +171,11 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     track = leader_track(scenario, t) if leader is None else leader
     ring = faults["followers"].max_after + 2
     lead_history = np.stack([track[q] for q in alg.leader_fields], axis=1)[:, None, None]  # (K, 1, 1, F, dim)
+    alive = np.ones((B, N), dtype=bool)  # cleared in place where a follower diverges
     boxes = {"followers": Mailbox(alg.shared, (B, *fl.valid.shape), ring, np.zeros((ring, B, N, len(alg.shared), dim)),
-                                  fl.src),
+                                  fl.src, alive),
              "leader": Mailbox(alg.leader_fields, (B, N, 1), faults["leader"].max_after + 2,
-                               np.ascontiguousarray(lead_history), ll.src)}
+                               np.ascontiguousarray(lead_history), ll.src, np.ones((B, 1), dtype=bool))}
     fbox, lbox = boxes["followers"], boxes["leader"]
     signal_field = np.array([alg.leader_fields.index(q) if q in alg.leader_fields else -1 for q in LEADER_SIGNALS])
     max_age = -1.0 if rt.max_age is None else rt.max_age
@@ -184,7 +185,6 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     record = np.empty((len(alg.recorded), rec.size, B, N, dim))  # every row is written
     recorded = dict(zip(alg.recorded, record, strict=True))
     ages = {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()}  # written every tick
-    alive = np.ones((B, N), dtype=bool)
     died = np.full((B, N), K)
     f_valid, l_valid = np.ascontiguousarray(fl.valid), np.ascontiguousarray(ll.valid)
     f_weight, l_weight = np.ascontiguousarray(fl.weight), np.ascontiguousarray(ll.weight)
@@ -228,15 +228,16 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
         # the messages of this tick: the followers' values go into the ring their copies are read from
         f_sent, f_after, f_dup = faults["followers"].plan(k, t, None if everybody_alive else alive[:, fl.src])
         l_sent, l_after, l_dup = faults["leader"].plan(k, t, None)
-        _kernels.send(k, shared, fbox.history, f_sent, f_after, fbox.pending, fbox.counts, l_sent, l_after,
-                      lbox.pending, lbox.counts)
+        _kernels.send(k, shared, fbox.history, f_sent, f_after, fbox.pending, fbox.extra, l_sent, l_after,
+                      lbox.pending, lbox.extra)
         for box, dup in ((fbox, f_dup), (lbox, l_dup)):
             if dup is not None:  # the second copies, with their own delays
-                _kernels.post(k, dup > 0, dup, box.pending, box.counts)
+                _kernels.post(k, dup > 0, dup, box.pending, box.extra)
     for box in boxes.values():
         box.drain(K, alive)
     counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
               for name in ("offered", "lost", "partitioned", "duplicated")}
+    counts["closed"] = fbox.closed.sum(axis=(1, 2))  # in flight when their sender diverged
     sent = faults["followers"].counts["offered"]  # every message a live follower published, per link
     lead_rec = {name: track[name][rec] for name in ("x0", "v0", "u0")}
     return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)

@@ -56,7 +56,7 @@ def analyse_runs(scenario: Scenario, models: list[FaultModel], seeds: list[int],
                  baseline: dict[str, np.ndarray] | None = None, chunk: int | None = None,
                  progress: Callable[[int], None] | None = None) -> list[T]:
     """``on_run(index, analysis, counts)`` for every run ``(models[i], seeds[i])``; returns what it returned, in
-    order. ``counts``: the run's fault counters (``offered``, ``lost``, ``partitioned``, ``duplicated``)."""
+    order. ``counts``: the run's fault counters (``offered``, ``lost``, ``partitioned``, ``duplicated``, ``closed``)."""
     if len(models) != len(seeds):
         raise ValueError(f"one seed per fault model: {len(models)} models, {len(seeds)} seeds")
     why = unbatchable(scenario, models)

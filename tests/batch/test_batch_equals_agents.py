@@ -50,6 +50,8 @@ def _both(sc: Scenario, model: FaultModel, duration: float = DURATION):
 CASES = {
     "first order, fault-free": ("paper-first-order", {}, FaultModel()),
     "first order, 20 ms": ("paper-first-order", {}, FaultModel(default=LinkFaults(delay=Constant(0.02)))),
+    "first order, every copy twice, 20 ms": (  # the second copy, used at the same tick, is stale
+        "paper-first-order", {}, FaultModel(default=LinkFaults(delay=Constant(0.02), duplicate=1.0))),
     "first order, implicit, 50 ms": ("paper-first-order", {"discretization": "implicit"},
                                      FaultModel(default=LinkFaults(delay=Constant(0.05)))),
     "second order, fault-free": ("paper-second-order", {}, FaultModel()),
@@ -114,27 +116,47 @@ def test_the_metrics_are_those_of_the_agent_runner() -> None:
     assert [w["code"] for w in rows[0]["health"]["warnings"]] == [w["code"] for w in reference["health"]["warnings"]]
 
 
-@pytest.mark.parametrize("model", [FaultModel(), FaultModel(
-    default=LinkFaults(delay=Constant(0.01)), partitions=(Partition(11.5, 12.0, links=(("f1", "f2"),)),))],
-    ids=["fault-free", "10 ms, partition"])
-def test_a_diverging_run_is_marked_diverged_by_both(model: FaultModel) -> None:
+DIVERGING = {  # k1, faults, max_age, duration
+    "fault-free": (80.0, FaultModel(), None, 12.0),
+    "10 ms, partition": (80.0, FaultModel(default=LinkFaults(delay=Constant(0.01)), partitions=(
+        Partition(11.5, 12.0, links=(("f1", "f2"),)),)), None, 12.0),
+    "10 ms, max_age": (80.0, FaultModel(default=LinkFaults(delay=Constant(0.01))), 0.1, 12.0),
+    "50 ms: copies in flight": (300.0, FaultModel(default=LinkFaults(delay=Constant(0.05))), None, 4.0),
+}
+
+
+@pytest.mark.parametrize("case", list(DIVERGING))
+def test_a_diverging_run_is_marked_diverged_by_both(case: str) -> None:
     # The agents' guard refuses estimates beyond [runtime] plausible, which the batched engine does not model:
     # unbounded here, so that both see the same divergence. The agents stop mid-way through a block of the
-    # engine's fault draws: what they would have sent after it is neither delivered nor counted.
-    base = _load("baseline-first-order", rate_hz=100.0, plausible=math.inf)
-    sc = dataclasses.replace(base, params=dataclasses.replace(base.params, k1=80.0))
-    runs, agents, _ = _both(sc, model, duration=12.0)
+    # engine's fault draws: what they would have sent after it is neither delivered nor counted; what they had in
+    # flight is dropped (closed); a diverged receiver counts nothing more (stale, overwritten, expired).
+    k1, model, max_age, duration = DIVERGING[case]
+    base = _load("baseline-first-order", rate_hz=100.0, plausible=math.inf, max_age=max_age)
+    sc = dataclasses.replace(base, params=dataclasses.replace(base.params, k1=k1))
+    runs, agents, grid = _both(sc, model, duration=duration)
     died = {fid: float(runs.t[k]) for fid, k in zip(sc.graph.ids, runs.died[0], strict=True) if k < runs.t.size}
     events = {a: r["t"] for a, recs in agents.records.items() for r in recs if r.get("what") == "diverged"}
     assert died and died == events
     assert all(k % _BLOCK for k in runs.died[0])  # inside a block
+    ts_batch, ts_agents = series_of(sc, runs, 0, grid), merge_run(sc, agents.records, duration)
+    for key, ref in ts_agents.items():
+        assert np.array_equal(np.isnan(ts_batch[key]), np.isnan(ref)), key
+        np.testing.assert_allclose(ts_batch[key], ref, rtol=0, atol=1e-9, equal_nan=True, err_msg=key)
     net_agents = network_statistics(agents.records, {a: sc.runtime.rate_of(a) for a in sc.agent_ids},
                                     sc.runtime.speed)
-    assert network_of(sc, runs, 0)["links"] == net_agents["links"]
+    net_batch = network_of(sc, runs, 0)
+    assert net_batch["links"] == net_agents["links"]
+    for agent, a in net_agents["agents"].items():
+        for key in ("received", "stale", "overwritten", "expired"):
+            assert net_batch["agents"][agent][key] == a[key], (agent, key)
     counted = agents.fault_statistics
     assert {k: int(v[0]) for k, v in runs.faults.items()} == {
         "offered": counted.offered, "lost": counted.lost, "partitioned": counted.partitioned,
-        "duplicated": counted.duplicated}
+        "duplicated": counted.duplicated, "closed": counted.closed}
+    assert (counted.closed > 0) == (case == "50 ms: copies in flight")
+    if max_age is not None:
+        assert sum(a["expired"] for a in net_agents["agents"].values()) > 0
 
 
 def _metric_over_seeds(sc: Scenario, model: FaultModel, seeds: int, duration: float) -> tuple[np.ndarray, np.ndarray]:
@@ -180,6 +202,8 @@ def test_the_compiled_loops_are_cached_on_disk_once_warmed_up() -> None:
     from lftrack.agents.batch import _kernels
     from lftrack.agents.batch.engine import warm_up
 
+    if not _kernels.caching():
+        pytest.skip("numba keeps no disk cache here (no writable cache directory): every process compiles")
     warm_up(_load("paper-second-order"))
     assert _kernels.cached()
 

@@ -85,3 +85,18 @@ def test_the_sweep_falls_back_to_the_agent_runner_for_an_algorithm_it_cannot_bat
     summary = json.loads((out / "sweep.json").read_text())
     assert summary["engines"]["algorithm=first-order"] == "batch"
     assert summary["engines"]["algorithm=leader-relay"].startswith("agents (algorithm leader-relay uses per-sender")
+
+
+def test_the_compile_notice_is_only_for_sweeps_that_run_batched() -> None:
+    import dataclasses
+
+    from lftrack.agents.cli import _sweeps_batched
+    from lftrack.agents.sweep_axes import variants
+
+    sc = scenarios.load("paper-first-order")
+    jittery = dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, jitter=0.1))  # falls back
+    assert _sweeps_batched(sc, [], "auto") and _sweeps_batched(sc, [], "batch")
+    assert not _sweeps_batched(sc, [], "agents")
+    assert not _sweeps_batched(jittery, [], "auto")
+    assert not _sweeps_batched(jittery, [], "batch")  # refused: the sweep says why
+    assert _sweeps_batched(jittery, variants(jittery, params=[("runtime.jitter", [0.1, 0.0])]), "auto")
