@@ -15,7 +15,7 @@ import time
 
 from lftrack import scenarios
 from lftrack.agents.batch import simulate_batch
-from lftrack.agents.batch.engine import ticks_of
+from lftrack.agents.batch.engine import ticks_of, warm_up
 from lftrack.agents.runtime.results import merge_run
 from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults
 
@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     T = args.duration
     grid, ticks = merge_run(sc, {}, T)["t"], ticks_of(sc, T).size
     lossy = FaultModel(default=LinkFaults(delay=Constant(0.02), loss=Bernoulli(0.1)))
+    warm_up(sc)  # the compiled loops loaded (or compiled) first: not in the first row
     for B in args.batch:
         models = [FaultModel()] if B == 1 else [lossy] * B
         cpu = time.process_time()
