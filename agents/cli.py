@@ -218,9 +218,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _compile_notice(command: str) -> None:
-    from lftrack.agents.batch._kernels import cached
+    from lftrack.agents.batch._kernels import UNCOMPILED, cached
 
-    if not cached():
+    if UNCOMPILED:
+        print(f"lftrack {command}: warning: {UNCOMPILED} (pip install -U numba)", file=sys.stderr)
+    elif not cached():
         print(f"lftrack {command}: compiling the batched engine's loops (the first use on this machine, ~10-20 s; "
               "then they load from a cache)", file=sys.stderr)
 

@@ -24,14 +24,25 @@ import os
 from collections.abc import Callable
 from typing import Any
 
-import numba
 import numpy as np
 
-__all__ = ["cached", "caching", "drain", "neighbour_sums", "post", "receive", "record", "send"]
+try:
+    import numba
+except ImportError as exc:  # e.g. a numpy newer than the installed numba supports
+    numba = None
+    UNCOMPILED = (f"numba is not importable ({exc}): the batched engine's loops run as plain Python "
+                  "(3x slower for one run, 25x for a batch of 20)")
+else:
+    UNCOMPILED = ""
+
+__all__ = ["UNCOMPILED", "cached", "caching", "drain", "neighbour_sums", "post", "receive", "record", "send"]
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
-    """Compiled on first use, cached on disk (next to this file, else in the user's cache directory)."""
+    """Compiled on first use, cached on disk (next to this file, else in the user's cache directory); the plain
+    function when numba cannot be imported (:data:`UNCOMPILED` says why)."""
+    if numba is None:
+        return fn
     try:
         return numba.njit(cache=True, nogil=True)(fn)
     except RuntimeError:  # no writable cache location: compile in every process instead
@@ -227,6 +238,8 @@ def neighbour_sums(fields: tuple, values: np.ndarray, heard: np.ndarray,
 def cached() -> bool:
     """Whether the loops were compiled on this machine before (their disk cache exists): else the first batched
     run compiles them (~10-20 s). Best effort: False when numba keeps no cache here."""
+    if numba is None:
+        return True  # nothing to compile
     try:
         return all(os.path.exists(k._cache._cache_file._index_path)
                    for k in (receive, drain, post, send, record, neighbour_sums))
@@ -236,6 +249,8 @@ def cached() -> bool:
 
 def caching() -> bool:
     """Whether numba keeps the compiled loops on disk here (it found a writable cache directory)."""
+    if numba is None:
+        return False
     from numba.core.caching import NullCache
 
     return getattr(receive, "_cache", None) is not None and not isinstance(receive._cache, NullCache)

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -223,3 +226,42 @@ def test_what_cannot_be_batched_is_named() -> None:
     with pytest.raises(ValueError, match=r"tick jitter.*agent runner"):
         simulate_batch(dataclasses.replace(sc, runtime=dataclasses.replace(sc.runtime, jitter=0.1)), [FaultModel()],
                        [0], duration=1.0, grid=np.arange(0, 1.0, 0.01))
+
+
+_PLAIN_PYTHON = """
+import sys
+sys.modules["numba"] = None  # as if it could not be imported
+import numpy as np
+from lftrack.agents.batch import _kernels
+assert _kernels.UNCOMPILED and not hasattr(_kernels.receive, "py_func")
+exec(sys.argv[1])
+np.savez(sys.argv[2], *records, *counts)
+"""
+_BATCH = """
+import dataclasses
+from lftrack import scenarios
+from lftrack.agents.batch import simulate_batch
+from lftrack.agents.runtime.results import merge_run
+from lftrack.transport.faults import Bernoulli, Constant, FaultModel, LinkFaults, Uniform
+sc = scenarios.load("paper-first-order")
+models = [FaultModel(default=LinkFaults(delay=Uniform(0.0, 0.04), loss=Bernoulli(0.2), duplicate=0.3)),
+          FaultModel(default=LinkFaults(delay=Constant(0.02)))]
+runs = simulate_batch(sc, models, [3, 4], duration=1.5, grid=merge_run(sc, {}, 1.5)["t"])
+records = [runs.followers[q] for q in sorted(runs.followers)]
+counts = [box.counts for box in runs.boxes.values()] + [runs.faults[q] for q in sorted(runs.faults)]
+"""
+
+
+def test_without_numba_the_loops_run_as_plain_python_with_the_same_results(tmp_path: Path) -> None:
+    # A numpy newer than the installed numba supports makes `import numba` fail: the engine still runs.
+    out = tmp_path / "plain.npz"
+    subprocess.run([sys.executable, "-c", _PLAIN_PYTHON, _BATCH, str(out)], check=True, timeout=240,
+                   stdin=subprocess.DEVNULL)
+    scope: dict = {}
+    exec(_BATCH, scope)
+    plain = np.load(out)
+    compiled = [*scope["records"], *scope["counts"]]
+    assert len(plain.files) == len(compiled)
+    for j, value in enumerate(compiled):
+        np.testing.assert_array_equal(plain[f"arr_{j}"], value)
+    assert scope["counts"][0][0].sum() > 0 and scope["counts"][0][1].sum() > 0  # copies received, and stale
