@@ -67,6 +67,16 @@ def _ticks(runs: BatchRuns, b: int, i: int | None) -> int:
     return int(runs.t.size if i is None else min(runs.died[b, i], runs.t.size))
 
 
+def _period(runs: BatchRuns, n: int, speed: float) -> tuple[float | None, float | None]:
+    """Mean and p95 of the wall time between the first ``n`` ticks: the same for every run that ticked as long."""
+    key = (n, speed)
+    if key not in runs.periods:
+        period = np.diff(runs.t[:n]) / speed
+        runs.periods[key] = ((float(period.mean()), float(np.percentile(period, 95))) if period.size
+                             else (None, None))
+    return runs.periods[key]
+
+
 def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None = None) -> dict[str, Any]:
     """``metrics["network"]`` of run ``b`` (the dict :func:`network_statistics` makes from records)."""
     speed = speed or scenario.runtime.speed
@@ -79,7 +89,7 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
         i = None if agent == "leader" else idx - 1
         n = _ticks(runs, b, i)
         t = runs.t[:n]
-        period = np.diff(t) / speed if t.size > 1 else np.array([])
+        mean, p95 = _period(runs, n, speed)
         rate = scenario.runtime.rate_of(agent)
         received: dict[str, int] = {}
         stale = overwritten = expired = 0
@@ -102,8 +112,7 @@ def network_of(scenario: Scenario, runs: BatchRuns, b: int, speed: float | None 
         all_ages.append(mine)
         agents[agent] = {
             "ticks": n, "rate_hz": rate,
-            "tick_period_wall_s": {"nominal": 1.0 / rate / speed, "mean": float(period.mean()) if period.size else None,
-                                   "p95": float(np.percentile(period, 95)) if period.size else None},
+            "tick_period_wall_s": {"nominal": 1.0 / rate / speed, "mean": mean, "p95": p95},
             "late_p95_s": 0.0 if n else None, "missed_ticks": 0, "late_substeps": 0,
             "on_time_fraction": 1.0 if n else None, "received": received, "rejected": {}, "stale": stale,
             "overwritten": overwritten, "expired": expired, "message_age_s": _quantiles(mine),

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -89,6 +89,8 @@ class BatchRuns:
     links: dict[str, LinkSet]
     ages: dict[str, np.ndarray]  # per mailbox: (K, B, N, S) sender tick held at each tick (-1 none)
     faults: dict[str, np.ndarray]  # per run (B,): offered, lost, partitioned, duplicated, closed
+    # network_of's tick-period statistics by (ticks, speed): the same for every run that ticked as long
+    periods: dict[tuple[int, float], tuple[float | None, float | None]] = field(default_factory=dict, repr=False)
 
 
 def follower_links(scenario: Scenario) -> LinkSet:
