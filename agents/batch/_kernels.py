@@ -4,13 +4,14 @@ Only bookkeeping lives here — mailboxes, the neighbour sums, the leader values
 stays in the plug-ins, evaluated on arrays by numpy. Arrays (``B`` runs, ``N`` receivers, ``S`` slots, ``F``
 fields, ``dim`` components):
 
-- a mailbox, the tuple ``(held, values, pending, extra, counts, history, src, sender_alive)``: ``held``
+- a mailbox, the tuple ``(held, values, pending, crowd, use_of, counts, history, src, sender_alive)``: ``held``
   ``(B, N, S)`` the sender's tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``, ``pending``
-  ``(R, B, N, S)`` the sender's tick of the copy used at tick ``j`` in row ``j % R`` (-1: none), ``extra``
-  ``(2, R, B, N, S)`` the other copies used at that tick (the same copy again, an older one it replaced),
-  ``counts`` ``(5, B, N, S)``: received, stale, overwritten, expired, closed (dropped in flight: the sender
-  diverged); ``history`` ``(H, B or 1, senders, F, dim)`` the senders' values by tick, row ``tick % H``;
-  ``src`` ``(N, S)`` the sender of each slot, ``sender_alive`` ``(B, senders)``.
+  ``(R, B, N, S)`` the newest sender's tick of the copies used at tick ``j``, in row ``j % R`` (-1: none),
+  ``crowd`` ``(R, B, N, S)`` how many other copies are used at that tick, ``use_of`` ``(2, R, B, N, S)`` the
+  tick at which the copy (0) and the duplicate (1) sent at tick ``q`` are used, row ``q % R``; ``counts``
+  ``(5, B, N, S)``: received, stale, overwritten, expired, closed (dropped in flight: the sender diverged);
+  ``history`` ``(H, B or 1, senders, F, dim)`` the senders' values by tick, row ``tick % H``; ``src`` ``(N, S)``
+  the sender of each slot, ``sender_alive`` ``(B, senders)``.
 
 One call per tick and direction (:func:`receive`, :func:`send`): a call costs more than its loops at these sizes.
 
@@ -63,12 +64,12 @@ def _row(k: int, base: int, tick: int, size: int) -> int:  # pragma: no cover
 @_jit
 def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray,
             ages: np.ndarray) -> None:  # pragma: no cover
-    """Take the copies used at tick ``k``: kept where newer than the value held (else stale; the same copy again
-    is stale, an older one it replaced overwritten); then, with ``max_age >= 0``, drop values older than
-    ``max_age`` (s); ``ages`` gets ``held``. Copies of a sender no longer alive (it diverged) are dropped and
-    counted as closed, as its transport drops what it has in flight; a receiver no longer ``alive`` ``(B, N)``
-    takes and counts nothing else."""
-    held, values, pending, extra, counts, history, src, sender_alive = box
+    """Take the copies used at tick ``k``: the newest is kept where newer than the value held (else stale); each
+    other copy is stale where no newer than the value held before, else overwritten (as the agents count an older
+    copy arriving first). Then, with ``max_age >= 0``, drop values older than ``max_age`` (s); ``ages`` gets
+    ``held``. Copies of a sender no longer alive (it diverged) are dropped and counted as closed, as its transport
+    drops what it has in flight; a receiver no longer ``alive`` ``(B, N)`` takes and counts nothing else."""
+    held, values, pending, crowd, use_of, counts, history, src, sender_alive = box
     ring, depth = pending.shape[0], history.shape[0]
     row, base = k % ring, k % depth
     n_b, n_i, n_s = held.shape
@@ -80,16 +81,14 @@ def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray
                 p = pending[row, b, i, s]
                 if p >= 0:
                     pending[row, b, i, s] = -1
-                    twins, replaced = extra[0, row, b, i, s], extra[1, row, b, i, s]
-                    extra[0, row, b, i, s] = 0
-                    extra[1, row, b, i, s] = 0
+                    others = crowd[row, b, i, s]
+                    crowd[row, b, i, s] = 0
                     j = src[i, s]
                     if not sender_alive[b, j]:
-                        counts[4, b, i, s] += 1 + twins + replaced
-                    elif not alive[b, i]:
-                        pass
-                    else:
-                        if p > held[b, i, s]:
+                        counts[4, b, i, s] += 1 + others
+                    elif alive[b, i]:
+                        before = held[b, i, s]
+                        if p > before:
                             counts[0, b, i, s] += 1
                             held[b, i, s] = p
                             h = _row(k, base, p, depth)
@@ -98,8 +97,19 @@ def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray
                                     values[f, b, i, s, d] = history[h, hb, j, f, d]
                         else:
                             counts[1, b, i, s] += 1
-                        counts[1, b, i, s] += twins
-                        counts[2, b, i, s] += replaced
+                        if others > 0:  # the send ticks whose copies are used now, besides the one kept
+                            kept = False
+                            for q in range(max(0, k - ring + 1), k):
+                                r = _row(k, row, q, ring)
+                                for w in range(2):
+                                    if use_of[w, r, b, i, s] != k:
+                                        continue
+                                    if q == p and not kept:
+                                        kept = True
+                                    elif q <= before or q == p:
+                                        counts[1, b, i, s] += 1
+                                    else:
+                                        counts[2, b, i, s] += 1
                 if max_age >= 0 and alive[b, i] and held[b, i, s] >= 0 and t[k] - t[held[b, i, s]] > max_age:
                     counts[3, b, i, s] += 1
                     held[b, i, s] = -1
@@ -150,7 +160,7 @@ def receive(k: int, t: np.ndarray, max_age: float, alive: np.ndarray, followers:
 def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
     """After the last tick ``k - 1``: take every copy still in flight; one replacing a copy no tick used counts
     as overwritten."""
-    held, counts, ring = box[0], box[4], box[2].shape[0]
+    held, counts, ring = box[0], box[5], box[2].shape[0]
     unused = np.zeros(held.shape, dtype=np.bool_)
     ages = np.empty(held.shape, dtype=np.int32)
     t = np.zeros(1)
@@ -163,11 +173,10 @@ def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
 
 
 @_jit
-def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
-         extra: np.ndarray) -> None:  # pragma: no cover
-    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later. Two copies used at the same
-    tick: the newer is kept; the other is counted when they arrive (:func:`_arrive`), as the same copy again (a
-    duplicate: stale) or as an older copy replaced (overwritten, whatever their order of arrival in the tick)."""
+def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray, crowd: np.ndarray,
+         use_of: np.ndarray, which: int) -> None:  # pragma: no cover
+    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later (``which``: 0 the copy, 1
+    the duplicate). Of the copies used at one tick the newest is kept; :func:`_arrive` counts the others."""
     ring = pending.shape[0]
     base = k % ring
     n_b, n_i, n_s = delivered.shape
@@ -175,20 +184,19 @@ def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
         for i in range(n_i):
             for s in range(n_s):
                 if delivered[b, i, s]:
-                    row = _row(k, base, k + after[b, i, s], ring)
+                    use = k + after[b, i, s]
+                    use_of[which, base, b, i, s] = use
+                    row = _row(k, base, use, ring)
                     q = pending[row, b, i, s]
-                    if q == k:
-                        extra[0, row, b, i, s] += 1
-                    else:
-                        if q >= 0:
-                            extra[1, row, b, i, s] += 1
+                    if q >= 0:
+                        crowd[row, b, i, s] += 1
+                    if k > q:
                         pending[row, b, i, s] = k
 
 
 @_jit
-def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray,
-         extra: np.ndarray, leader_delivered: np.ndarray, leader_after: np.ndarray, leader_pending: np.ndarray,
-         leader_extra: np.ndarray) -> None:  # pragma: no cover
+def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, after: np.ndarray, box: tuple,
+         leader_delivered: np.ndarray, leader_after: np.ndarray, leader_box: tuple) -> None:  # pragma: no cover
     """The messages of tick ``k``: the followers' values (``fields``: one ``(B, N, dim)`` array per field) into
     their ``history``, and the copies of both kinds of links posted (:func:`post`)."""
     row = k % history.shape[0]
@@ -198,8 +206,8 @@ def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, afte
             for n in range(q.shape[1]):
                 for d in range(q.shape[2]):
                     history[row, b, n, f, d] = q[b, n, d]
-    post(k, delivered, after, pending, extra)
-    post(k, leader_delivered, leader_after, leader_pending, leader_extra)
+    post(k, delivered, after, box[2], box[3], box[4], 0)
+    post(k, leader_delivered, leader_after, leader_box[2], leader_box[3], leader_box[4], 0)
 
 
 @_jit

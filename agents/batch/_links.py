@@ -3,10 +3,10 @@
 Links of one kind (follower → follower, or leader → follower) are laid out as ``(B, N, S)``: run ``b``,
 receiver ``i``, slot ``s`` (the ``s``-th sender of ``i``). A :class:`Mailbox` holds the latest value per link
 (``held`` = the sender's tick index, ``-1`` not heard) and a ring of pending deliveries, one entry per
-``(use tick, link)`` (two copies of one link used at the same tick: the newer is kept; the other counted as
-``stale`` when it is the same copy, else as ``overwritten`` whatever their order of arrival within the tick, where
-the agents count an older copy arriving first as received and overwritten, a newer one first as received and the
-older stale), walked by the compiled loops of
+``(use tick, link)`` (copies of one link used at the same tick: the newest is kept; another is ``stale`` where it
+is no newer than the value held before, else ``overwritten`` whatever their order of arrival within the tick,
+where the agents count such an older copy arriving first as received and overwritten, after the newer as
+stale), walked by the compiled loops of
 :mod:`._kernels`; :class:`LinkDraws` decides, a block of ticks at a time (the faults do not depend on the
 agents' values), which links send and after how many ticks the copy is used, with the semantics of
 :class:`~lftrack.transport.faults.FaultInjector`:
@@ -272,7 +272,8 @@ class Mailbox:
         self.held = np.full(shape, -1, dtype=np.int64)  # sender's tick of the value held, -1 none
         self.values = np.zeros((len(fields), *shape, history.shape[-1]))
         self.pending = np.full((ring, *shape), -1, dtype=np.int64)
-        self.extra = np.zeros((2, ring, *shape), dtype=np.int64)
+        self.crowd = np.zeros((ring, *shape), dtype=np.int64)
+        self.use_of = np.full((2, ring, *shape), -1, dtype=np.int64)
         self.counts = np.zeros((5, *shape), dtype=np.int64)
 
     received = property(lambda self: self.counts[0])
@@ -287,9 +288,9 @@ class Mailbox:
 
     @property
     def arrays(self) -> tuple[np.ndarray, ...]:
-        """``(held, values, pending, extra, counts, history, src, sender_alive)``: the mailbox as :mod:`._kernels`
-        takes it."""
-        return (self.held, self.values, self.pending, self.extra, self.counts, self.history, self.src,
+        """``(held, values, pending, crowd, use_of, counts, history, src, sender_alive)``: the mailbox as
+        :mod:`._kernels` takes it."""
+        return (self.held, self.values, self.pending, self.crowd, self.use_of, self.counts, self.history, self.src,
                 self.sender_alive)
 
     def drain(self, k: int, alive: np.ndarray) -> None:

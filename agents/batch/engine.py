@@ -230,11 +230,10 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
         # the messages of this tick: the followers' values go into the ring their copies are read from
         f_sent, f_after, f_dup = faults["followers"].plan(k, t, None if everybody_alive else alive[:, fl.src])
         l_sent, l_after, l_dup = faults["leader"].plan(k, t, None)
-        _kernels.send(k, shared, fbox.history, f_sent, f_after, fbox.pending, fbox.extra, l_sent, l_after,
-                      lbox.pending, lbox.extra)
+        _kernels.send(k, shared, fbox.history, f_sent, f_after, f_arrays, l_sent, l_after, l_arrays)
         for box, dup in ((fbox, f_dup), (lbox, l_dup)):
             if dup is not None:  # the second copies, with their own delays
-                _kernels.post(k, dup > 0, dup, box.pending, box.extra)
+                _kernels.post(k, dup > 0, dup, box.pending, box.crowd, box.use_of, 1)
     for box in boxes.values():
         box.drain(K, alive)
     counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())

@@ -265,3 +265,20 @@ def test_without_numba_the_loops_run_as_plain_python_with_the_same_results(tmp_p
     for j, value in enumerate(compiled):
         np.testing.assert_array_equal(plain[f"arr_{j}"], value)
     assert scope["counts"][0][0].sum() > 0 and scope["counts"][0][1].sum() > 0  # copies received, and stale
+
+
+def test_copies_used_at_one_tick_are_counted_against_the_value_held_before() -> None:
+    # One link: copies sent at ticks 10, 11 and 12 are used at 14, 12 and 14. Tick 12 takes 11; at 14 the copy of 12
+    # is newer (received) and the copy of 10 no newer than 11 (stale, in whatever order the agents get them).
+    from lftrack.agents.batch import _kernels
+    from lftrack.agents.batch._links import Mailbox
+
+    alive = np.ones((1, 1), dtype=bool)
+    box = Mailbox(("x",), (1, 1, 1), 6, np.zeros((6, 1, 1, 1, 1)), np.zeros((1, 1), dtype=np.int64), alive)
+    t, ages, one = np.arange(30) / 100.0, np.empty((1, 1, 1), dtype=np.int32), np.ones((1, 1, 1), dtype=bool)
+    for k in range(16):
+        _kernels._arrive(k, t, -1.0, box.arrays, alive, ages)
+        if k in (after := {10: 4, 11: 1, 12: 2}):
+            _kernels.post(k, one, np.full((1, 1, 1), after[k]), box.pending, box.crowd, box.use_of, 0)
+    assert box.held[0, 0, 0] == 12
+    assert [int(box.counts[q][0, 0, 0]) for q in range(3)] == [2, 1, 0]  # received, stale, overwritten
