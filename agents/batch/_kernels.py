@@ -4,11 +4,12 @@ Only bookkeeping lives here — mailboxes, the neighbour sums, the leader values
 stays in the plug-ins, evaluated on arrays by numpy. Arrays (``B`` runs, ``N`` receivers, ``S`` slots, ``F``
 fields, ``dim`` components):
 
-- a mailbox, the tuple ``(held, values, pending, crowd, use_of, counts, history, src, sender_alive)``: ``held``
-  ``(B, N, S)`` the sender's tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``, ``pending``
-  ``(R, B, N, S)`` the newest sender's tick of the copies used at tick ``j``, in row ``j % R`` (-1: none),
-  ``crowd`` ``(R, B, N, S)`` how many other copies are used at that tick, ``use_of`` ``(2, R, B, N, S)`` the
-  tick at which the copy (0) and the duplicate (1) sent at tick ``q`` are used, row ``q % R``; ``counts``
+- a mailbox, the tuple ``(held, values, pending, crowd, use_of, arrival, counts, history, src, sender_alive)``:
+  ``held`` ``(B, N, S)`` the sender's tick of the value held (-1: none), ``values`` ``(F, B, N, S, dim)``,
+  ``pending`` ``(R, B, N, S)`` the newest sender's tick of the copies used at tick ``j``, in row ``j % R`` (-1:
+  none), ``crowd`` ``(R, B, N, S)`` how many other copies are used at that tick, ``use_of`` and ``arrival``
+  ``(2, R, B, N, S)`` the tick at which the copy (0) and the duplicate (1) sent at tick ``q`` are used, and
+  their arrival times (send time + delay), row ``q % R``; ``counts``
   ``(5, B, N, S)``: received, stale, overwritten, expired, closed (dropped in flight: the sender diverged);
   ``history`` ``(H, B or 1, senders, F, dim)`` the senders' values by tick, row ``tick % H``; ``src`` ``(N, S)``
   the sender of each slot, ``sender_alive`` ``(B, senders)``.
@@ -62,14 +63,45 @@ def _row(k: int, base: int, tick: int, size: int) -> int:  # pragma: no cover
 
 
 @_jit
+def _in_order(k: int, row: int, ring: int, use_of: np.ndarray, arrival: np.ndarray, counts: np.ndarray, before: int,
+              b: int, i: int, s: int) -> None:  # pragma: no cover
+    """Count the copies of link ``(b, i, s)`` used at tick ``k`` (found by their send ticks) in order of arrival
+    (ties: the earlier send first): received where newer than the value held, overwritten from the second one
+    received on, else stale."""
+    ticks = np.empty(2 * ring, dtype=np.int64)
+    times = np.empty(2 * ring)
+    n = 0
+    for q in range(max(0, k - ring + 1), k):
+        r = _row(k, row, q, ring)
+        for w in range(2):
+            if use_of[w, r, b, i, s] == k:
+                a, m = arrival[w, r, b, i, s], n
+                while m > 0 and (times[m - 1] > a or (times[m - 1] == a and ticks[m - 1] > q)):
+                    ticks[m], times[m] = ticks[m - 1], times[m - 1]
+                    m -= 1
+                ticks[m], times[m] = q, a
+                n += 1
+    held, taken = before, False
+    for m in range(n):
+        if ticks[m] > held:
+            counts[0, b, i, s] += 1
+            if taken:
+                counts[2, b, i, s] += 1
+            held, taken = ticks[m], True
+        else:
+            counts[1, b, i, s] += 1
+
+
+@_jit
 def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray,
             ages: np.ndarray) -> None:  # pragma: no cover
-    """Take the copies used at tick ``k``: the newest is kept where newer than the value held (else stale); each
-    other copy is stale where no newer than the value held before, else overwritten (as the agents count an older
-    copy arriving first). Then, with ``max_age >= 0``, drop values older than ``max_age`` (s); ``ages`` gets
-    ``held``. Copies of a sender no longer alive (it diverged) are dropped and counted as closed, as its transport
-    drops what it has in flight; a receiver no longer ``alive`` ``(B, N)`` takes and counts nothing else."""
-    held, values, pending, crowd, use_of, counts, history, src, sender_alive = box
+    """Take the copies used at tick ``k``, in their order of arrival, as :meth:`FollowerCore.on_message` does:
+    one newer than the value held is received (overwritten if another was received since the last tick), the
+    others are stale; the newest is kept. Then, with ``max_age >= 0``, drop values older than ``max_age`` (s);
+    ``ages`` gets ``held``. Copies of a sender no longer alive (it diverged) are dropped and counted as closed, as
+    its transport drops what it has in flight; a receiver no longer ``alive`` ``(B, N)`` takes and counts nothing
+    else."""
+    held, values, pending, crowd, use_of, arrival, counts, history, src, sender_alive = box
     ring, depth = pending.shape[0], history.shape[0]
     row, base = k % ring, k % depth
     n_b, n_i, n_s = held.shape
@@ -88,28 +120,19 @@ def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray
                         counts[4, b, i, s] += 1 + others
                     elif alive[b, i]:
                         before = held[b, i, s]
+                        if others == 0:
+                            if p > before:
+                                counts[0, b, i, s] += 1
+                            else:
+                                counts[1, b, i, s] += 1
+                        else:
+                            _in_order(k, row, ring, use_of, arrival, counts, before, b, i, s)
                         if p > before:
-                            counts[0, b, i, s] += 1
                             held[b, i, s] = p
                             h = _row(k, base, p, depth)
                             for f in range(values.shape[0]):
                                 for d in range(values.shape[4]):
                                     values[f, b, i, s, d] = history[h, hb, j, f, d]
-                        else:
-                            counts[1, b, i, s] += 1
-                        if others > 0:  # the send ticks whose copies are used now, besides the one kept
-                            kept = False
-                            for q in range(max(0, k - ring + 1), k):
-                                r = _row(k, row, q, ring)
-                                for w in range(2):
-                                    if use_of[w, r, b, i, s] != k:
-                                        continue
-                                    if q == p and not kept:
-                                        kept = True
-                                    elif q <= before or q == p:
-                                        counts[1, b, i, s] += 1
-                                    else:
-                                        counts[2, b, i, s] += 1
                 if max_age >= 0 and alive[b, i] and held[b, i, s] >= 0 and t[k] - t[held[b, i, s]] > max_age:
                     counts[3, b, i, s] += 1
                     held[b, i, s] = -1
@@ -160,7 +183,7 @@ def receive(k: int, t: np.ndarray, max_age: float, alive: np.ndarray, followers:
 def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
     """After the last tick ``k - 1``: take every copy still in flight; one replacing a copy no tick used counts
     as overwritten."""
-    held, counts, ring = box[0], box[5], box[2].shape[0]
+    held, counts, ring = box[0], box[6], box[2].shape[0]
     unused = np.zeros(held.shape, dtype=np.bool_)
     ages = np.empty(held.shape, dtype=np.int32)
     t = np.zeros(1)
@@ -173,10 +196,12 @@ def drain(k: int, box: tuple, alive: np.ndarray) -> None:  # pragma: no cover
 
 
 @_jit
-def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray, crowd: np.ndarray,
-         use_of: np.ndarray, which: int) -> None:  # pragma: no cover
-    """Copies sent at tick ``k`` on the ``delivered`` links, used ``after`` ticks later (``which``: 0 the copy, 1
-    the duplicate). Of the copies used at one tick the newest is kept; :func:`_arrive` counts the others."""
+def post(k: int, now: float, delivered: np.ndarray, after: np.ndarray, delay: np.ndarray, box: tuple,
+         which: int) -> None:  # pragma: no cover
+    """Copies sent at tick ``k`` (time ``now``) on the ``delivered`` links, used ``after`` ticks later, ``delay``
+    (s) after ``now`` (``which``: 0 the copy, 1 the duplicate), into ``box`` = ``(pending, crowd, use_of,
+    arrival)`` of a mailbox. Of the copies used at one tick the newest is kept; :func:`_arrive` counts them all."""
+    pending, crowd, use_of, arrival = box
     ring = pending.shape[0]
     base = k % ring
     n_b, n_i, n_s = delivered.shape
@@ -186,6 +211,7 @@ def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray, 
                 if delivered[b, i, s]:
                     use = k + after[b, i, s]
                     use_of[which, base, b, i, s] = use
+                    arrival[which, base, b, i, s] = now + delay[b, i, s]
                     row = _row(k, base, use, ring)
                     q = pending[row, b, i, s]
                     if q >= 0:
@@ -195,8 +221,9 @@ def post(k: int, delivered: np.ndarray, after: np.ndarray, pending: np.ndarray, 
 
 
 @_jit
-def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, after: np.ndarray, box: tuple,
-         leader_delivered: np.ndarray, leader_after: np.ndarray, leader_box: tuple) -> None:  # pragma: no cover
+def send(k: int, now: float, fields: tuple, history: np.ndarray, delivered: np.ndarray, after: np.ndarray,
+         delay: np.ndarray, box: tuple, leader_delivered: np.ndarray, leader_after: np.ndarray,
+         leader_delay: np.ndarray, leader_box: tuple) -> None:  # pragma: no cover
     """The messages of tick ``k``: the followers' values (``fields``: one ``(B, N, dim)`` array per field) into
     their ``history``, and the copies of both kinds of links posted (:func:`post`)."""
     row = k % history.shape[0]
@@ -206,8 +233,8 @@ def send(k: int, fields: tuple, history: np.ndarray, delivered: np.ndarray, afte
             for n in range(q.shape[1]):
                 for d in range(q.shape[2]):
                     history[row, b, n, f, d] = q[b, n, d]
-    post(k, delivered, after, box[2], box[3], box[4], 0)
-    post(k, leader_delivered, leader_after, leader_box[2], leader_box[3], leader_box[4], 0)
+    post(k, now, delivered, after, delay, box, 0)
+    post(k, now, leader_delivered, leader_after, leader_delay, leader_box, 0)
 
 
 @_jit

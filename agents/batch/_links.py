@@ -3,10 +3,8 @@
 Links of one kind (follower → follower, or leader → follower) are laid out as ``(B, N, S)``: run ``b``,
 receiver ``i``, slot ``s`` (the ``s``-th sender of ``i``). A :class:`Mailbox` holds the latest value per link
 (``held`` = the sender's tick index, ``-1`` not heard) and a ring of pending deliveries, one entry per
-``(use tick, link)`` (copies of one link used at the same tick: the newest is kept; another is ``stale`` where it
-is no newer than the value held before, else ``overwritten`` whatever their order of arrival within the tick,
-where the agents count such an older copy arriving first as received and overwritten, after the newer as
-stale), walked by the compiled loops of
+``(use tick, link)`` (copies of one link used at the same tick: the newest is kept, and the copies are counted
+in their order of arrival as :meth:`FollowerCore.on_message` counts them), walked by the compiled loops of
 :mod:`._kernels`; :class:`LinkDraws` decides, a block of ticks at a time (the faults do not depend on the
 agents' values), which links send and after how many ticks the copy is used, with the semantics of
 :class:`~lftrack.transport.faults.FaultInjector`:
@@ -111,6 +109,7 @@ class LinkDraws:
         self.max_after = int(use_after(np.array([min(bound, MAX_DELAY_S)]), rate)[0])
         fixed = use_after(np.where(self.valid, self.const, self.const.max(initial=0.0)), rate)
         self.fixed_after = np.array(np.broadcast_to(fixed, shape), dtype=np.int64)  # writable: one compiled form
+        self.fixed_delay = np.array(np.minimum(self.const, MAX_DELAY_S), dtype=float)
         self.bad = np.zeros(shape, dtype=bool)
         self._rngs = [np.random.default_rng(s) for s in seeds]
         self.counts = {k: np.zeros(shape, dtype=np.int64) for k in ("offered", "lost", "partitioned", "duplicated")}
@@ -156,7 +155,8 @@ class LinkDraws:
             normal = np.stack([rng.standard_normal((_BLOCK, 2, *shape)) for rng in self._rngs], axis=2)[:size]
         return {name: stacked[:size, j] for j, name in enumerate(names)}, normal
 
-    def _delay(self, u: np.ndarray, jit: np.ndarray, z: np.ndarray | None) -> np.ndarray:
+    def _delay(self, u: np.ndarray, jit: np.ndarray, z: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``(after, delay)``: the ticks after which copies are used, and their delays (s)."""
         d = self.const
         if self.uniform:
             d = np.where(self.family == 1, self.a + (self.b - self.a) * u, d)
@@ -164,22 +164,25 @@ class LinkDraws:
             d = np.where(self.family == 2, self.a + self.b * z, d)
             d = np.where(self.family == 3, np.exp(self.a + self.b * z), d)
         d = np.maximum(d + self.jitter * (2.0 * jit - 1.0), 0.0)
-        return use_after(np.minimum(d, MAX_DELAY_S), self.rate)
+        d = np.minimum(d, MAX_DELAY_S)
+        return use_after(d, self.rate), d
 
-    def plan(self, k: int, t: np.ndarray, alive: np.ndarray | None) -> tuple[np.ndarray, np.ndarray,
-                                                                           np.ndarray | None]:
-        """Which links deliver the copy sent at tick ``k``, after how many ticks, and which send a second copy.
+    def plan(self, k: int, t: np.ndarray, alive: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """Which links deliver the copy sent at tick ``k``, after how many ticks and which delay (s), and which send a
+        second copy.
 
-        Returns ``(delivered, after, after2 or None)``, each ``(B, N, S)``; ``after2 > 0`` where a duplicate leaves.
+        Returns ``(delivered, after, delay, after2 or None, delay2 or None)``, each ``(B, N, S)``; ``after2 > 0``
+        where a duplicate leaves.
         The links' fates are drawn a block of :data:`_BLOCK` ticks at a time (``alive``: ``(B, N, S)``, whether
         each link's sender is alive at the block's first tick, None when all are) and counted then in
         :attr:`counts`; :meth:`stop` takes back what a sender that stops later in the block would have sent."""
         if self._plan is None or k >= self._plan.end:
             self._plan = self._plan_block(k, t, alive)
         plan, i = self._plan, k - self._plan.start
-        after = plan.after if plan.after.ndim == 3 else plan.after[i]
-        after2 = plan.after2[i] if plan.duplicated is not None and plan.duplicated[i].any() else None
-        return plan.delivered[i], after, after2
+        after, delay = (plan.after, plan.delay) if plan.after.ndim == 3 else (plan.after[i], plan.delay[i])
+        if plan.duplicated is not None and plan.duplicated[i].any():
+            return plan.delivered[i], after, delay, plan.after2[i], plan.delay2[i]
+        return plan.delivered[i], after, delay, None, None
 
     def stop(self, k: int, links: np.ndarray) -> None:
         """The senders of ``links`` ``(B, N, S)`` send nothing from tick ``k`` on: uncount the rest of the block."""
@@ -203,13 +206,13 @@ class LinkDraws:
         shape = (size, *self.valid.shape)
         sending = np.broadcast_to(self.valid if alive is None else self.valid & alive, shape)
         self.counts["offered"] += size * sending[0]
-        plan = _Plan(k0, k0 + size, sending, sending, self.fixed_after)
+        plan = _Plan(k0, k0 + size, sending, sending, self.fixed_after, self.fixed_delay)
         if not (self.random_delay or self.lossy or self.dups or self.windows):
             plan.delivered = np.ascontiguousarray(sending)  # the compiled loops take C arrays
             return plan
         u, z = self._draws(size)
         if self.random_delay:
-            plan.after = self._delay(u["delay"], u["jitter"], None if z is None else z[:, 0])
+            plan.after, plan.delay = self._delay(u["delay"], u["jitter"], None if z is None else z[:, 0])
         delivered = sending
         sent_at = t[k0:k0 + size, None, None, None]
         for start, end, links in self.windows:
@@ -235,8 +238,8 @@ class LinkDraws:
         if self.dups:
             plan.duplicated = delivered & (u["dup"] < self.p_dup)
             self.counts["duplicated"] += plan.duplicated.sum(axis=0)
-            plan.after2 = np.where(plan.duplicated, self._delay(u["delay2"], u["jitter2"],
-                                                                None if z is None else z[:, 1]), 0)
+            after2, plan.delay2 = self._delay(u["delay2"], u["jitter2"], None if z is None else z[:, 1])
+            plan.after2 = np.where(plan.duplicated, after2, 0)
         plan.delivered = np.ascontiguousarray(delivered)
         return plan
 
@@ -250,7 +253,9 @@ class _Plan:
     sending: np.ndarray
     delivered: np.ndarray
     after: np.ndarray  # (B, N, S) the same at every tick, or (ticks, B, N, S)
+    delay: np.ndarray  # s, shaped as after
     after2: np.ndarray | None = None
+    delay2: np.ndarray | None = None
     lost: np.ndarray | None = None
     cut: np.ndarray | None = None
     duplicated: np.ndarray | None = None
@@ -274,6 +279,7 @@ class Mailbox:
         self.pending = np.full((ring, *shape), -1, dtype=np.int64)
         self.crowd = np.zeros((ring, *shape), dtype=np.int64)
         self.use_of = np.full((2, ring, *shape), -1, dtype=np.int64)
+        self.arrival = np.zeros((2, ring, *shape))
         self.counts = np.zeros((5, *shape), dtype=np.int64)
 
     received = property(lambda self: self.counts[0])
@@ -288,10 +294,15 @@ class Mailbox:
 
     @property
     def arrays(self) -> tuple[np.ndarray, ...]:
-        """``(held, values, pending, crowd, use_of, counts, history, src, sender_alive)``: the mailbox as
+        """``(held, values, pending, crowd, use_of, arrival, counts, history, src, sender_alive)``: the mailbox as
         :mod:`._kernels` takes it."""
-        return (self.held, self.values, self.pending, self.crowd, self.use_of, self.counts, self.history, self.src,
-                self.sender_alive)
+        return (self.held, self.values, self.pending, self.crowd, self.use_of, self.arrival, self.counts,
+                self.history, self.src, self.sender_alive)
+
+    @property
+    def in_flight(self) -> tuple[np.ndarray, ...]:
+        """``(pending, crowd, use_of, arrival)``: what :func:`._kernels.post` writes."""
+        return self.pending, self.crowd, self.use_of, self.arrival
 
     def drain(self, k: int, alive: np.ndarray) -> None:
         """After the last tick ``k - 1``: deliver every copy still in flight (the agent runner's scheduler runs

@@ -182,6 +182,7 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     signal_field = np.array([alg.leader_fields.index(q) if q in alg.leader_fields else -1 for q in LEADER_SIGNALS])
     max_age = -1.0 if rt.max_age is None else rt.max_age
     f_arrays, l_arrays = fbox.arrays, lbox.arrays
+    f_flight, l_flight = fbox.in_flight, lbox.in_flight
     state = {k: np.broadcast_to(v, (B, N, dim)).copy()
              for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()}
     record = np.empty((len(alg.recorded), rec.size, B, N, dim))  # every row is written
@@ -228,12 +229,14 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
                 for name, value in zip(alg.recorded, signals, strict=True):
                     recorded[name][j] = np.where(alive[..., None], value, np.nan)
         # the messages of this tick: the followers' values go into the ring their copies are read from
-        f_sent, f_after, f_dup = faults["followers"].plan(k, t, None if everybody_alive else alive[:, fl.src])
-        l_sent, l_after, l_dup = faults["leader"].plan(k, t, None)
-        _kernels.send(k, shared, fbox.history, f_sent, f_after, f_arrays, l_sent, l_after, l_arrays)
-        for box, dup in ((fbox, f_dup), (lbox, l_dup)):
+        f_sent, f_after, f_delay, f_dup, f_delay2 = faults["followers"].plan(
+            k, t, None if everybody_alive else alive[:, fl.src])
+        l_sent, l_after, l_delay, l_dup, l_delay2 = faults["leader"].plan(k, t, None)
+        _kernels.send(k, now, shared, fbox.history, f_sent, f_after, f_delay, f_flight, l_sent, l_after, l_delay,
+                      l_flight)
+        for flight, dup, delay2 in ((f_flight, f_dup, f_delay2), (l_flight, l_dup, l_delay2)):
             if dup is not None:  # the second copies, with their own delays
-                _kernels.post(k, dup > 0, dup, box.pending, box.crowd, box.use_of, 1)
+                _kernels.post(k, now, dup > 0, dup, delay2, flight, 1)
     for box in boxes.values():
         box.drain(K, alive)
     counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())

@@ -191,6 +191,26 @@ def test_random_loss_and_delay_have_the_distribution_of_the_agent_runner() -> No
     _same_mean(batch, agents)
 
 
+def test_the_counts_of_copies_have_the_distribution_of_the_agent_runner() -> None:
+    # Random delays reorder copies and land several on one tick: received, stale and overwritten as the agents count.
+    sc = _load("paper-first-order", rate_hz=100.0)
+    model = FaultModel(default=LinkFaults(delay=Uniform(0.0, 0.06), loss=Bernoulli(0.2), duplicate=0.2))
+    seeds, duration = 10, 3.0
+    runs = simulate_batch(sc, [model] * seeds, list(range(seeds)), duration=duration,
+                          grid=merge_run(sc, {}, duration)["t"])
+    rates = {a: sc.runtime.rate_of(a) for a in sc.agent_ids}
+    nets = [network_statistics(simulate_virtual(sc, seed=s, duration=duration, faults=model, progress=False).records,
+                               rates, sc.runtime.speed) for s in range(seeds)]
+
+    def total(net: dict, key: str) -> int:
+        return sum(sum(a[key].values()) if key == "received" else a[key] for name, a in net["agents"].items()
+                   if name != "leader")
+
+    for key in ("received", "stale", "overwritten"):
+        batch = np.array([total(network_of(sc, runs, b), key) for b in range(seeds)])
+        _same_mean(batch, np.array([total(net, key) for net in nets]))
+
+
 @pytest.mark.slow
 def test_bursts_duplicates_and_jitter_have_the_distribution_of_the_agent_runner() -> None:
     sc = _load("paper-first-order", rate_hz=100.0)
@@ -267,18 +287,25 @@ def test_without_numba_the_loops_run_as_plain_python_with_the_same_results(tmp_p
     assert scope["counts"][0][0].sum() > 0 and scope["counts"][0][1].sum() > 0  # copies received, and stale
 
 
-def test_copies_used_at_one_tick_are_counted_against_the_value_held_before() -> None:
-    # One link: copies sent at ticks 10, 11 and 12 are used at 14, 12 and 14. Tick 12 takes 11; at 14 the copy of 12
-    # is newer (received) and the copy of 10 no newer than 11 (stale, in whatever order the agents get them).
+@pytest.mark.parametrize(("sends", "counts"), [
+    ({10: 0.035, 11: 0.005, 12: 0.0195}, [2, 1, 0]),  # 10, 12 at tick 14, after 11 at 12: 10 is stale either way
+    ({10: 0.040, 11: 0.005, 12: 0.012}, [2, 1, 0]),
+    ({10: 0.035, 12: 0.0195}, [2, 0, 1]),  # 10 first: received, then 12 received and overwrites it unused
+    ({10: 0.040, 12: 0.012}, [1, 1, 0]),  # 12 first: 10 is stale
+], ids=["older first", "newer first", "both new, older first", "both new, newer first"])
+def test_copies_used_at_one_tick_are_counted_in_their_order_of_arrival(sends: dict[int, float],
+                                                                      counts: list[int]) -> None:
+    # One link, 100 Hz, copies sent at ticks 10, 11, 12 with these delays (s): FollowerCore.on_message's counts.
     from lftrack.agents.batch import _kernels
-    from lftrack.agents.batch._links import Mailbox
+    from lftrack.agents.batch._links import Mailbox, use_after
 
     alive = np.ones((1, 1), dtype=bool)
     box = Mailbox(("x",), (1, 1, 1), 6, np.zeros((6, 1, 1, 1, 1)), np.zeros((1, 1), dtype=np.int64), alive)
     t, ages, one = np.arange(30) / 100.0, np.empty((1, 1, 1), dtype=np.int32), np.ones((1, 1, 1), dtype=bool)
     for k in range(16):
         _kernels._arrive(k, t, -1.0, box.arrays, alive, ages)
-        if k in (after := {10: 4, 11: 1, 12: 2}):
-            _kernels.post(k, one, np.full((1, 1, 1), after[k]), box.pending, box.crowd, box.use_of, 0)
+        if k in sends:
+            delay = np.full((1, 1, 1), sends[k])
+            _kernels.post(k, t[k], one, use_after(delay, 100.0), delay, box.in_flight, 0)
     assert box.held[0, 0, 0] == 12
-    assert [int(box.counts[q][0, 0, 0]) for q in range(3)] == [2, 1, 0]  # received, stale, overwritten
+    assert [int(box.counts[q][0, 0, 0]) for q in range(3)] == counts  # received, stale, overwritten
