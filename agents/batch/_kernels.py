@@ -64,12 +64,10 @@ def _row(k: int, base: int, tick: int, size: int) -> int:  # pragma: no cover
 
 @_jit
 def _in_order(k: int, row: int, ring: int, use_of: np.ndarray, arrival: np.ndarray, counts: np.ndarray, before: int,
-              b: int, i: int, s: int) -> None:  # pragma: no cover
+              b: int, i: int, s: int, ticks: np.ndarray, times: np.ndarray) -> None:  # pragma: no cover
     """Count the copies of link ``(b, i, s)`` used at tick ``k`` (found by their send ticks) in order of arrival
     (ties: the earlier send first): received where newer than the value held, overwritten from the second one
-    received on, else stale."""
-    ticks = np.empty(2 * ring, dtype=np.int64)
-    times = np.empty(2 * ring)
+    received on, else stale. ``ticks``, ``times``: scratch of ``2 * ring``."""
     n = 0
     for q in range(max(0, k - ring + 1), k):
         r = _row(k, row, q, ring)
@@ -106,6 +104,7 @@ def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray
     row, base = k % ring, k % depth
     n_b, n_i, n_s = held.shape
     per_run = history.shape[1] > 1
+    ticks, times = np.empty(2 * ring, dtype=np.int64), np.empty(2 * ring)  # scratch of _in_order
     for b in range(n_b):
         hb = b if per_run else 0
         for i in range(n_i):
@@ -126,7 +125,7 @@ def _arrive(k: int, t: np.ndarray, max_age: float, box: tuple, alive: np.ndarray
                             else:
                                 counts[1, b, i, s] += 1
                         else:
-                            _in_order(k, row, ring, use_of, arrival, counts, before, b, i, s)
+                            _in_order(k, row, ring, use_of, arrival, counts, before, b, i, s, ticks, times)
                         if p > before:
                             held[b, i, s] = p
                             h = _row(k, base, p, depth)
