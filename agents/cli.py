@@ -161,7 +161,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"lftrack run: the batched engine cannot run {scenario.name} ({', '.join(why)}); "
                   "falling back to the agent runner", file=sys.stderr)
         else:
-            _compile_notice("run")
+            _compile_notice("run", [scenario])
     if args.virtual and args.engine == "batch" and not why:
         metrics = run_batch_to_dir(scenario, out, seed=args.seed, duration=args.duration)
     elif args.virtual:
@@ -217,24 +217,33 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0 if result.exact else 1
 
 
-def _compile_notice(command: str) -> None:
-    from lftrack.agents.batch._kernels import UNCOMPILED, cached
+def _compile_notice(command: str, batched: list[Any]) -> None:
+    """What the batched runs of ``batched`` (scenarios) are about to compile, or why they run slower."""
+    from lftrack.agents.batch._kernels import UNCOMPILED
+    from lftrack.agents.batch.engine import to_compile, why_not_compiled
 
     if UNCOMPILED:
         print(f"lftrack {command}: warning: {UNCOMPILED} (pip install -U numba)", file=sys.stderr)
-    elif not cached():
-        print(f"lftrack {command}: compiling the batched engine's loops (the first use on this machine, ~10-20 s; "
-              "then they load from a cache)", file=sys.stderr)
+        return
+    for why in dict.fromkeys(why_not_compiled(sc) for sc in batched):
+        if why:
+            print(f"lftrack {command}: note: {why}: its tick runs in numpy (slower: ~20x for one run)",
+                  file=sys.stderr)
+    pending = to_compile(batched)
+    if pending:
+        print(f"lftrack {command}: compiling the batched engine's tick ({', '.join(pending)}; the first use on "
+              "this machine, ~15-40 s each; then it loads from a cache)", file=sys.stderr)
 
 
-def _sweeps_batched(scenario: Any, grid_variants: list[Any], engine: str) -> bool:
-    """Whether a sweep of ``scenario`` (or of ``grid_variants``) runs anything on the batched engine."""
+def _sweeps_batched(scenario: Any, grid_variants: list[Any], engine: str) -> list[Any]:
+    """The scenarios of a sweep of ``scenario`` (or of ``grid_variants``) that run on the batched engine."""
     from lftrack.agents._sweep_runs import choose_engine
 
     try:
-        return any(choose_engine(sc, engine)[0] == "batch" for sc in [v.scenario for v in grid_variants] or [scenario])
+        return [sc for sc in [v.scenario for v in grid_variants] or [scenario]
+                if choose_engine(sc, engine)[0] == "batch"]
     except ValueError:  # the sweep itself says what is wrong
-        return False
+        return []
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -250,8 +259,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     grid_variants = variants(scenario, params=args.param or [], algorithms=algorithms, rates=args.rate or [])
     name = scenario.name + (f"-{algorithms[0]}" if len(algorithms) == 1 else "")
     out = Path(args.out) if args.out else default_out_dir(name, "sweep")
-    if _sweeps_batched(scenario, grid_variants, args.engine):
-        _compile_notice("sweep")
+    batched = _sweeps_batched(scenario, grid_variants, args.engine)
+    if batched:
+        _compile_notice("sweep", batched)
     try:
         table = sweep(scenario, args.delay, args.loss, seeds=args.seeds, jobs=args.jobs, out=out,
                       duration=args.duration, engine=args.engine, variants=grid_variants)

@@ -237,14 +237,15 @@ def send(k: int, now: float, fields: tuple, history: np.ndarray, delivered: np.n
 
 
 @_jit
-def record(j: int, signals: tuple, out: np.ndarray) -> None:  # pragma: no cover
-    """Row ``j`` of the recorded signals ``out`` ``(signals, rows, B, N, dim)``."""
+def record(j: int, signals: tuple, out: np.ndarray, alive: np.ndarray) -> None:  # pragma: no cover
+    """Row ``j`` of the recorded signals ``out`` ``(signals, rows, B, N, dim)``: NaN for a follower no longer
+    ``alive`` ``(B, N)`` (its records end)."""
     for g in range(len(signals)):
         q = signals[g]
         for b in range(q.shape[0]):
             for n in range(q.shape[1]):
                 for d in range(q.shape[2]):
-                    out[g, j, b, n, d] = q[b, n, d]
+                    out[g, j, b, n, d] = q[b, n, d] if alive[b, n] else np.nan
 
 
 @_jit

@@ -40,7 +40,7 @@ from lftrack.transport.faults import (
     Uniform,
 )
 
-__all__ = ["MAX_DELAY_S", "LinkDraws", "LinkSet", "Mailbox", "use_after"]
+__all__ = ["MAX_DELAY_S", "LinkDraws", "LinkSet", "Mailbox", "plan_arrays", "use_after"]
 
 MAX_DELAY_S = 60.0  # cap of the unbounded delay laws (normal, lognormal), simulated s
 _BLOCK = 256  # ticks of random numbers drawn per run at once
@@ -176,13 +176,18 @@ class LinkDraws:
         The links' fates are drawn a block of :data:`_BLOCK` ticks at a time (``alive``: ``(B, N, S)``, whether
         each link's sender is alive at the block's first tick, None when all are) and counted then in
         :attr:`counts`; :meth:`stop` takes back what a sender that stops later in the block would have sent."""
-        if self._plan is None or k >= self._plan.end:
-            self._plan = self._plan_block(k, t, alive)
-        plan, i = self._plan, k - self._plan.start
+        plan = self.block(k, t, alive)
+        i = k - plan.start
         after, delay = (plan.after, plan.delay) if plan.after.ndim == 3 else (plan.after[i], plan.delay[i])
         if plan.duplicated is not None and plan.duplicated[i].any():
             return plan.delivered[i], after, delay, plan.after2[i], plan.delay2[i]
         return plan.delivered[i], after, delay, None, None
+
+    def block(self, k: int, t: np.ndarray, alive: np.ndarray | None) -> _Plan:
+        """The block of draws tick ``k`` is in, drawn now if ``k`` is past the last one (see :meth:`plan`)."""
+        if self._plan is None or k >= self._plan.end:
+            self._plan = self._plan_block(k, t, alive)
+        return self._plan
 
     def stop(self, k: int, links: np.ndarray) -> None:
         """The senders of ``links`` ``(B, N, S)`` send nothing from tick ``k`` on: uncount the rest of the block."""
@@ -242,6 +247,23 @@ class LinkDraws:
             plan.after2 = np.where(plan.duplicated, after2, 0)
         plan.delivered = np.ascontiguousarray(delivered)
         return plan
+
+
+def plan_arrays(plan: _Plan | None, shape: tuple[int, int, int]) -> tuple:
+    """``(delivered, after, delay, after2, delay2, duplicates)`` of ``plan`` as the compiled tick takes them: each
+    ``(ticks or 1, B, N, S)`` C arrays (one row where the same at every tick, zeros where no duplicates), and
+    whether any copy is duplicated. No plan: one tick that delivers nothing."""
+    one = (1, *shape)
+    if plan is None:
+        return (np.zeros(one, dtype=bool), np.ones(one, dtype=np.int64), np.zeros(one), np.zeros(one, dtype=np.int64),
+                np.zeros(one), False)
+    after, delay = (plan.after[None], plan.delay[None]) if plan.after.ndim == 3 else (plan.after, plan.delay)
+    dup = plan.duplicated is not None
+    after2 = plan.after2 if dup else np.zeros(one, dtype=np.int64)
+    delay2 = plan.delay2 if dup else np.zeros(one)
+    c = np.ascontiguousarray
+    return (c(plan.delivered), c(after, dtype=np.int64), c(delay, dtype=float), c(after2, dtype=np.int64),
+            c(delay2, dtype=float), dup)
 
 
 @dataclass

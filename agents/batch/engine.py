@@ -26,11 +26,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-from lftrack.agents.batch import _kernels
-from lftrack.agents.batch._links import LinkDraws, LinkSet, Mailbox
+from lftrack.agents.batch import _compiled, _kernels
+from lftrack.agents.batch._links import LinkDraws, LinkSet, Mailbox, plan_arrays
 from lftrack.agents.core.algorithm import LEADER_SIGNALS
 from lftrack.agents.core.discrete import Step
 from lftrack.agents.core.params import Params
@@ -38,7 +39,8 @@ from lftrack.agents.runtime.agent import DivergedError
 from lftrack.scenarios import Scenario
 from lftrack.transport.faults import FaultModel
 
-__all__ = ["BatchRuns", "leader_track", "simulate_batch", "ticks_of", "unbatchable", "warm_up"]
+__all__ = ["BatchRuns", "leader_track", "simulate_batch", "ticks_of", "to_compile", "unbatchable", "warm_up",
+           "why_not_compiled"]
 
 
 def unbatchable(scenario: Scenario, models: list[FaultModel] | None = None) -> list[str]:
@@ -89,6 +91,7 @@ class BatchRuns:
     links: dict[str, LinkSet]
     ages: dict[str, np.ndarray]  # per mailbox: (K, B, N, S) sender tick held at each tick (-1 none)
     faults: dict[str, np.ndarray]  # per run (B,): offered, lost, partitioned, duplicated, closed
+    compiled: bool = False  # the tick ran compiled (else in numpy: engine.why_not_compiled says why)
     # network_of's tick-period statistics by (ticks, speed): the same for every run that ticked as long
     periods: dict[tuple[int, float], tuple[float | None, float | None]] = field(default_factory=dict, repr=False)
 
@@ -135,7 +138,8 @@ def _batched_params(p: Params) -> Params:
 
 
 def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int], *,
-                   duration: float, grid: np.ndarray, leader: dict[str, np.ndarray] | None = None) -> BatchRuns:
+                   duration: float, grid: np.ndarray, leader: dict[str, np.ndarray] | None = None,
+                   compiled: bool | None = None) -> BatchRuns:
     """Run ``scenario`` once per ``(models[b], seeds[b])``; records the ticks that the merge onto ``grid`` needs.
 
     Run ``b`` draws its link faults from ``SeedSequence([seeds[b], 12, kind])``: runs with the same seed share their
@@ -144,7 +148,7 @@ def simulate_batch(scenario: Scenario, models: list[FaultModel], seeds: list[int
     if why:
         raise ValueError(f"{scenario.name} cannot run on the batched engine ({', '.join(why)}); use the agent runner")
     with np.errstate(all="ignore"):  # a diverging run overflows: its agents stop, as in the agent runner
-        return _simulate(scenario, models, seeds, duration, grid, leader)
+        return _simulate(scenario, models, seeds, duration, grid, leader, compiled)
 
 
 def warm_up(scenario: Scenario) -> None:
@@ -154,8 +158,29 @@ def warm_up(scenario: Scenario) -> None:
     simulate_batch(scenario, [FaultModel()], [0], duration=3 / scenario.runtime.rate_of("leader"), grid=t[:1])
 
 
+@dataclass
+class _Tick:
+    """What both forms of the tick loop (:func:`_numpy_ticks`, :func:`_compiled_ticks`) work on."""
+
+    scenario: Scenario
+    p: Params
+    implicit: bool
+    t: np.ndarray
+    slot_of: np.ndarray  # (K,) row of the record written at each tick, -1 none
+    max_age: float
+    faults: dict[str, LinkDraws]
+    links: dict[str, LinkSet]
+    boxes: dict[str, Mailbox]
+    alive: np.ndarray  # (B, N), cleared in place where a follower diverges
+    died: np.ndarray  # (B, N)
+    state: dict[str, np.ndarray]
+    record: np.ndarray  # (signals, rows, B, N, dim)
+    ages: dict[str, np.ndarray]
+    signal_field: np.ndarray
+
+
 def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], duration: float, grid: np.ndarray,
-              leader: dict[str, np.ndarray] | None) -> BatchRuns:
+              leader: dict[str, np.ndarray] | None, compiled: bool | None) -> BatchRuns:
     alg, g, rt = scenario.algorithm, scenario.graph, scenario.runtime
     B, N, dim = len(models), g.n, scenario.dim
     rate = rt.rate_of("leader")
@@ -164,8 +189,6 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     rec = record_ticks(t, grid)
     slot_of = np.full(K, -1)
     slot_of[rec] = np.arange(rec.size)
-    p = _batched_params(scenario.params)
-    implicit = rt.discretization == "implicit"
     links = {"followers": follower_links(scenario), "leader": leader_links(scenario)}
     faults = {k: LinkDraws(ls, models, [np.random.SeedSequence([seed, 12, j]) for seed in seeds], rate)
               for j, (k, ls) in enumerate(links.items())}
@@ -173,35 +196,130 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
     track = leader_track(scenario, t) if leader is None else leader
     ring = faults["followers"].max_after + 2
     lead_history = np.stack([track[q] for q in alg.leader_fields], axis=1)[:, None, None]  # (K, 1, 1, F, dim)
-    alive = np.ones((B, N), dtype=bool)  # cleared in place where a follower diverges
+    alive = np.ones((B, N), dtype=bool)
     boxes = {"followers": Mailbox(alg.shared, (B, *fl.valid.shape), ring, np.zeros((ring, B, N, len(alg.shared), dim)),
                                   fl.src, alive),
              "leader": Mailbox(alg.leader_fields, (B, N, 1), faults["leader"].max_after + 2,
                                np.ascontiguousarray(lead_history), ll.src, np.ones((B, 1), dtype=bool))}
-    fbox, lbox = boxes["followers"], boxes["leader"]
-    signal_field = np.array([alg.leader_fields.index(q) if q in alg.leader_fields else -1 for q in LEADER_SIGNALS])
-    max_age = -1.0 if rt.max_age is None else rt.max_age
+    tick = _Tick(
+        scenario, _batched_params(scenario.params), rt.discretization == "implicit", t, slot_of,
+        -1.0 if rt.max_age is None else rt.max_age, faults, links, boxes, alive, np.full((B, N), K),
+        {k: np.broadcast_to(v, (B, N, dim)).copy()
+         for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()},
+        np.empty((len(alg.recorded), rec.size, B, N, dim)),  # every row is written
+        {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()},  # written every tick
+        np.array([alg.leader_fields.index(q) if q in alg.leader_fields else -1 for q in LEADER_SIGNALS]))
+    run = _compiled_tick(scenario, tick.p, tick.implicit) if compiled is not False else None
+    if compiled and run is None:
+        raise ValueError(f"{scenario.name}: the tick cannot be compiled ({why_not_compiled(scenario)})")
+    if run is None:
+        _numpy_ticks(tick)
+    else:
+        _compiled_ticks(tick, *run)
+    for box in boxes.values():
+        box.drain(K, alive)
+    counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
+              for name in ("offered", "lost", "partitioned", "duplicated")}
+    counts["closed"] = boxes["followers"].closed.sum(axis=(1, 2))  # in flight when their sender diverged
+    sent = faults["followers"].counts["offered"]  # every message a live follower published, per link
+    lead_rec = {name: track[name][rec] for name in ("x0", "v0", "u0")}
+    recorded = dict(zip(alg.recorded, tick.record, strict=True))
+    return BatchRuns(t, float(duration), rec, lead_rec, recorded, tick.died, sent, boxes, links, tick.ages, counts,
+                     compiled=run is not None)
+
+
+def why_not_compiled(scenario: Scenario) -> str:
+    """Why the batched engine runs ``scenario``'s tick in numpy rather than compiled; empty when it compiles it."""
+    if _kernels.UNCOMPILED:
+        return _kernels.UNCOMPILED
+    try:
+        _compiled.trace_tick(scenario.algorithm, _batched_params(scenario.params), n=scenario.graph.n,
+                             implicit=scenario.runtime.discretization == "implicit")
+    except Exception as exc:  # whatever stops the tracer: the numpy tick runs (and raises it)
+        return f"algorithm {scenario.algorithm.name}: {exc}"
+    return ""
+
+
+def to_compile(scenarios: Iterable[Scenario]) -> list[str]:
+    """The algorithms of ``scenarios`` whose compiled tick the first batched run here will compile (it is not in
+    numba's disk cache yet; best effort, as :func:`._kernels.cached`)."""
+    if _kernels.UNCOMPILED:
+        return []
+    names = []
+    for sc in scenarios:
+        run = _compiled_tick(sc, _batched_params(sc.params), sc.runtime.discretization == "implicit")
+        if run is not None and not _compiled.cached(run[1]) and sc.algorithm.name not in names:
+            names.append(sc.algorithm.name)
+    if not _kernels.cached():
+        names.append("the loops over links")
+    return names
+
+
+def _compiled_tick(scenario: Scenario, p: Params, implicit: bool) -> tuple[Any, _compiled.TickProgram] | None:
+    if _kernels.UNCOMPILED:
+        return None
+    try:
+        program = _compiled.trace_tick(scenario.algorithm, p, implicit=implicit, n=scenario.graph.n)
+    except Exception:  # see why_not_compiled
+        return None
+    return _compiled.load(program), program
+
+
+def _compiled_ticks(c: _Tick, run: Any, program: _compiled.TickProgram) -> None:
+    """The ticks in the compiled form: ``run`` goes on until a follower diverges or the faults need their next
+    block of draws, and is resumed where it stopped."""
+    alg, (B, N), dim = c.scenario.algorithm, c.alive.shape, c.scenario.dim
+    fl, fbox, lbox = c.links["followers"], c.boxes["followers"], c.boxes["leader"]
+    buffer = lambda: np.zeros((B, N, dim))  # noqa: E731
+    states = tuple(np.ascontiguousarray(c.state[q]) for q in alg.states)
+    observed = tuple(buffer() for _ in program.observed)
+    derivatives = tuple(buffer() for _ in alg.states)
+    held = (buffer(), np.zeros((len(alg.shared), B, N, dim)), np.zeros((len(LEADER_SIGNALS), B, N, dim)),
+            np.zeros(B * N * dim), np.zeros(B * N * dim))  # u, nbr, leader values, b and degree per element
+    pf = program.per_follower  # (n, N) -> per element of the flat (B, N, dim) views
+    per_follower = np.ascontiguousarray(np.broadcast_to(pf[:, None, :, None], (pf.shape[0], B, N, dim)).reshape(
+        pf.shape[0], B * N * dim))
+    f_plan = l_plan = None
+    k, resume, f_valid = 0, False, np.ascontiguousarray(fl.valid)
+    while True:
+        f_arrays = plan_arrays(f_plan, fbox.held.shape)
+        l_arrays = plan_arrays(l_plan, lbox.held.shape)
+        k, why = run(k, c.t.size, resume, c.t, c.slot_of, c.max_age, c.alive, c.died, fbox.arrays,
+                     c.ages["followers"], f_valid, np.ascontiguousarray(fl.weight), lbox.arrays, c.ages["leader"],
+                     np.ascontiguousarray(c.links["leader"].valid), np.ascontiguousarray(c.links["leader"].weight),
+                     c.signal_field, fbox.in_flight, lbox.in_flight, *f_arrays, *l_arrays,
+                     0 if f_plan is None else f_plan.start, 0 if f_plan is None else f_plan.end, c.record,
+                     program.scalars, per_follower, *states, *observed, *derivatives, *held)
+        if why == _compiled.DONE:
+            return
+        if why == _compiled.DIED:
+            c.faults["followers"].stop(k, (c.died == k)[:, fl.src] & f_valid[None])
+        if f_plan is None or k >= f_plan.end:
+            f_plan = c.faults["followers"].block(k, c.t, None if c.alive.all() else c.alive[:, fl.src])
+            l_plan = c.faults["leader"].block(k, c.t, None)
+        resume = True
+
+
+def _numpy_ticks(c: _Tick) -> None:
+    """The ticks in numpy, the plug-in's functions called on ``(B, N, dim)`` arrays."""
+    alg, t, p, state, alive, died, faults = c.scenario.algorithm, c.t, c.p, c.state, c.alive, c.died, c.faults
+    fl, ll = c.links["followers"], c.links["leader"]
+    fbox, lbox = c.boxes["followers"], c.boxes["leader"]
     f_arrays, l_arrays = fbox.arrays, lbox.arrays
     f_flight, l_flight = fbox.in_flight, lbox.in_flight
-    state = {k: np.broadcast_to(v, (B, N, dim)).copy()
-             for k, v in alg.initial_state(scenario.x_init, scenario.v_init, scenario.params).items()}
-    record = np.empty((len(alg.recorded), rec.size, B, N, dim))  # every row is written
-    recorded = dict(zip(alg.recorded, record, strict=True))
-    ages = {k: np.empty((K, *box.held.shape), dtype=np.int32) for k, box in boxes.items()}  # written every tick
-    died = np.full((B, N), K)
     f_valid, l_valid = np.ascontiguousarray(fl.valid), np.ascontiguousarray(ll.valid)
     f_weight, l_weight = np.ascontiguousarray(fl.weight), np.ascontiguousarray(ll.weight)
     everybody_alive = True
     held = None  # (leader, b, nbr, degree, obs, rate) of the previous tick
-    for k in range(K):
+    for k in range(t.size):
         now = t[k]
         if held is not None:
             lead, b_in, nbr, degree, obs, ds = held
             state = alg.advance(state, obs, nbr, lead, b_in, p, Step(now - t[k - 1], degree), ds=ds,
-                                implicit=implicit)
-        heard_f, degree, lead, b_new = _kernels.receive(k, t, max_age, alive, f_arrays, ages["followers"][k], f_valid,
-                                                        f_weight, l_arrays, ages["leader"][k], l_valid, l_weight,
-                                                        signal_field)
+                                implicit=c.implicit)
+        heard_f, degree, lead, b_new = _kernels.receive(k, t, c.max_age, alive, f_arrays, c.ages["followers"][k],
+                                                        f_valid, f_weight, l_arrays, c.ages["leader"][k], l_valid,
+                                                        l_weight, c.signal_field)
         lead_new = dict(zip(LEADER_SIGNALS, lead, strict=True))
         if held is not None and alg.rebase is not None:
             changed = held[1] != b_new
@@ -219,15 +337,9 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
             everybody_alive = False
             faults["followers"].stop(k, bad[:, fl.src] & f_valid[None])
         held = (lead_new, b_new, nbr, degree, obs, ds)
-        if slot_of[k] >= 0:
-            j = slot_of[k]
+        if c.slot_of[k] >= 0:
             last = {**state, **obs, "u": u}
-            signals = _c_arrays(last[name] for name in alg.recorded)
-            if everybody_alive:
-                _kernels.record(j, signals, record)
-            else:
-                for name, value in zip(alg.recorded, signals, strict=True):
-                    recorded[name][j] = np.where(alive[..., None], value, np.nan)
+            _kernels.record(c.slot_of[k], _c_arrays(last[name] for name in alg.recorded), c.record, alive)
         # the messages of this tick: the followers' values go into the ring their copies are read from
         f_sent, f_after, f_delay, f_dup, f_delay2 = faults["followers"].plan(
             k, t, None if everybody_alive else alive[:, fl.src])
@@ -237,14 +349,6 @@ def _simulate(scenario: Scenario, models: list[FaultModel], seeds: list[int], du
         for flight, dup, delay2 in ((f_flight, f_dup, f_delay2), (l_flight, l_dup, l_delay2)):
             if dup is not None:  # the second copies, with their own delays
                 _kernels.post(k, now, dup > 0, dup, delay2, flight, 1)
-    for box in boxes.values():
-        box.drain(K, alive)
-    counts = {name: sum(lf.counts[name].sum(axis=(1, 2)) for lf in faults.values())
-              for name in ("offered", "lost", "partitioned", "duplicated")}
-    counts["closed"] = fbox.closed.sum(axis=(1, 2))  # in flight when their sender diverged
-    sent = faults["followers"].counts["offered"]  # every message a live follower published, per link
-    lead_rec = {name: track[name][rec] for name in ("x0", "v0", "u0")}
-    return BatchRuns(t, float(duration), rec, lead_rec, recorded, died, sent, boxes, links, ages, counts)
 
 
 def _c_arrays(arrays: Iterable[np.ndarray]) -> tuple[np.ndarray, ...]:

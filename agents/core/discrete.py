@@ -66,7 +66,9 @@ def implicit_switching(sliding: np.ndarray, rate: np.ndarray, coeff: Any, d: np.
     s_pred = sliding + h * coeff * rate
     width = h * gain * d * coeff
     layer = p.remedy.width if p.remedy.kind == "boundary_layer" else 0.0
-    if (width > 0).all():  # the usual case, kept cheap: an agent ticks this on vectors of length dim
+    # the usual case, kept cheap: an agent ticks this on vectors of length dim. The general form below equals it
+    # where it applies, and is what a traced width takes (the batched engine's compiled tick)
+    if isinstance(width, np.ndarray) and (width > 0).all():
         sigma = np.minimum(np.maximum(s_pred / (width + layer), -1.0), 1.0)
     else:  # d = 0, nobody heard, or a negative d (a leakage overshoot has no implicit solution): explicit sgn
         denom = np.maximum(width, 0.0) + layer
