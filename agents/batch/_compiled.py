@@ -17,6 +17,7 @@ import importlib.util
 import os
 import sys
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -157,41 +158,54 @@ def kernel_dir() -> Path:
 
 
 _LOADED: dict[str, ModuleType] = {}
+_LOCK = threading.Lock()
+
+
+def _private(folder: Path) -> Path:
+    """``folder``, made if need be, refused if another user owns it or others may write in it (a shared temporary
+    directory: nobody else may plant a module or numba cache there)."""
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    st = folder.stat()
+    if st.st_uid != os.getuid() or st.st_mode & 0o022:
+        raise OSError(f"{folder} is not this user's own (owner uid {st.st_uid}, mode {st.st_mode & 0o777:o})")
+    return folder
 
 
 def load(program: TickProgram) -> Any:
-    """The compiled ``run`` of ``program`` (its module written on first use, compiled by numba on first call)."""
+    """The compiled ``run`` of ``program`` (its module written on first use, compiled by numba on first call).
+    Raises OSError where no directory is writable."""
     name = program.name
-    if name in _LOADED:
-        return _LOADED[name].run
-    path = None
-    for folder in (kernel_dir(), Path(tempfile.gettempdir()) / f"lftrack-kernels-{os.getuid()}"):
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            path = folder / f"{name}.py"
-            if not path.exists() or path.read_text() != program.source:
-                tmp = folder / f".{name}.{os.getpid()}.tmp"
-                tmp.write_text(program.source)
-                os.replace(tmp, path)  # atomic: concurrent writers write the same text
-            break
-        except OSError:
-            path = None
-    if path is None:
-        raise OSError("no writable directory for the compiled tick (set LFTRACK_KERNEL_DIR)")
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    _LOADED[name] = module
-    return module.run
+    with _LOCK:
+        if name in _LOADED:
+            return _LOADED[name].run
+        path, why = None, []
+        for folder in (kernel_dir(), Path(tempfile.gettempdir()) / f"lftrack-kernels-{os.getuid()}"):
+            try:
+                path = _private(folder) / f"{name}.py"
+                if not path.exists() or path.read_text() != program.source:
+                    tmp = folder / f".{name}.{os.getpid()}.{threading.get_ident()}.tmp"
+                    tmp.write_text(program.source)
+                    os.replace(tmp, path)  # atomic: concurrent writers write the same text
+                break
+            except OSError as exc:
+                path = None
+                why.append(str(exc))
+        if path is None:
+            raise OSError(f"no writable directory for the compiled tick (set LFTRACK_KERNEL_DIR): {'; '.join(why)}")
+        spec = importlib.util.spec_from_file_location(name, path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules[name] = module
+        _LOADED[name] = module
+        return module.run
 
 
 def cached(program: TickProgram) -> bool:
     """Whether ``program`` was compiled on this machine before (best effort, as :func:`._kernels.cached`)."""
     try:
         return os.path.exists(load(program)._cache._cache_file._index_path)
-    except (AttributeError, OSError):  # caching off, or numba's internals moved
+    except (AttributeError, OSError):  # caching off, nowhere to write, or numba's internals moved
         return False
 
 
@@ -203,7 +217,14 @@ import numpy as np
 
 from lftrack.agents.batch._kernels import neighbour_sums, post, receive, record, send
 
-_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+def _jit(fn):
+    try:
+        return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    except RuntimeError:  # no writable cache location: compile in every process instead
+        return numba.njit(nogil=True, error_model="numpy")(fn)
+
 {helpers}
 
 @_jit

@@ -35,12 +35,14 @@ _BINARY = {"+": operator.add, "-": operator.sub, "*": operator.mul, "/": operato
            "<": operator.lt, "<=": operator.le, ">": operator.gt, ">=": operator.ge, "==": operator.eq,
            "!=": operator.ne, "&": operator.and_, "|": operator.or_, "min": np.minimum, "max": np.maximum}
 _UNARY = {"neg": operator.neg, "abs": np.abs, "sign": np.sign, "sqrt": np.sqrt, "sq": np.square,
-          "not": np.logical_not}
+          "not": np.logical_not, "invert": operator.invert}
 _UFUNCS = {np.add: "+", np.subtract: "-", np.multiply: "*", np.true_divide: "/", np.less: "<",
            np.less_equal: "<=", np.greater: ">", np.greater_equal: ">=", np.equal: "==", np.not_equal: "!=",
            np.logical_and: "&", np.logical_or: "|", np.minimum: "min", np.maximum: "max", np.negative: "neg",
            np.absolute: "abs", np.sign: "sign", np.sqrt: "sqrt", np.square: "sq", np.logical_not: "not"}
-_BOOL = {"<", "<=", ">", ">=", "==", "!=", "&", "|", "not"}
+_BOOL = {"<", "<=", ">", ">=", "==", "!=", "&", "|", "not", "invert"}
+_LOGIC = {"&", "|", "not", "invert"}  # on booleans only (numpy's bitwise / logical rules differ on numbers)
+_ARITHMETIC = {"+", "-", "*", "/", "neg", "abs", "sign", "sqrt", "sq", "min", "max", "clip"}
 
 
 class Sym:
@@ -79,7 +81,7 @@ class Sym:
     def __rand__(self, o: Any) -> Sym: return _apply("&", o, self)
     def __or__(self, o: Any) -> Sym: return _apply("|", self, o)
     def __ror__(self, o: Any) -> Sym: return _apply("|", o, self)
-    def __invert__(self) -> Sym: return _apply("not", self)
+    def __invert__(self) -> Sym: return _apply("invert", self)
     def __neg__(self) -> Sym: return _apply("neg", self)
     def __pos__(self) -> Sym: return self
     def __abs__(self) -> Sym: return _apply("abs", self)
@@ -99,6 +101,8 @@ class Sym:
     __hash__ = object.__hash__
 
     def __bool__(self) -> bool:
+        if self.is_known:  # a branch on the gains: fixed for the run (the code of each branch is its own)
+            return bool(self.known)
         raise NotTraceable("a branch (if / and / or) on a traced value")
 
     def __float__(self) -> float:
@@ -152,13 +156,18 @@ def _apply(op: str, *xs: Any) -> Sym:
             return _known(np.clip(*(a.known for a in args)))
         fn = _BINARY.get(op) or _UNARY[op]
         return _known(fn(*(a.known for a in args)))
+    if op in _ARITHMETIC and any(a.is_bool for a in args if not a.is_known):
+        raise NotTraceable(f"arithmetic ({op}) on a traced boolean (numpy's bool rules are not traced)")
+    if op in _LOGIC and not all(a.is_bool or (a.is_known and isinstance(a.known, (bool, np.bool_)))
+                                for a in args):
+        raise NotTraceable(f"{op} of a traced number (only of booleans)")
     return Sym(op, args)
 
 
 def _where(cond: Any, a: Any, b: Any) -> Sym:
     c = _lift(cond)
-    if c.is_known:
-        raise NotTraceable("numpy.where on a condition known at trace time (use an if)")
+    if c.is_known or not c.is_bool:
+        raise NotTraceable("numpy.where on a condition that is not a traced boolean")
     return Sym("where", (c, _lift(a), _lift(b)))
 
 
@@ -169,19 +178,19 @@ def _sign(x):  # numpy's sign: 0 at 0, NaN at NaN
 
 
 @_jit
-def _min(a, b):  # numpy's minimum: NaN propagates
-    return a if (a <= b or a != a) else b
+def _min(a, b):  # numpy's minimum: NaN propagates, the second operand on a tie (+0 / -0)
+    return a if (a < b or a != a) else b
 
 
 @_jit
-def _max(a, b):  # numpy's maximum: NaN propagates
-    return a if (a >= b or a != a) else b
+def _max(a, b):  # numpy's maximum: NaN propagates, the second operand on a tie
+    return a if (a > b or a != a) else b
 
 
 @_jit
-def _clip(x, lo, hi):  # numpy's clip: min(max(x, lo), hi), NaN propagates
-    m = x if (x != x or x > lo) else lo
-    return m if (m != m or m < hi) else hi
+def _clip(x, lo, hi):  # numpy's clip with number bounds: x on a tie with one, NaN propagates, hi if lo > hi
+    m = x if (x != x or x >= lo) else lo
+    return m if (m != m or m <= hi) else hi
 '''
 
 _INFIX = {"+", "-", "*", "/", "<", "<=", ">", ">=", "==", "!="}
@@ -195,12 +204,12 @@ class Trace:
 
     scalars: list[float] = field(default_factory=list)
     per_follower: list[np.ndarray] = field(default_factory=list)  # each (N,)
-    _slot: dict[int, str] = field(default_factory=dict)
+    _slot: dict[int, tuple[Sym, str]] = field(default_factory=dict)  # by id, the Sym kept (its id stays its own)
 
     def known(self, s: Sym) -> str:
         """The code reading a value known at trace time."""
         if id(s) in self._slot:
-            return self._slot[id(s)]
+            return self._slot[id(s)][1]
         v = s.known
         if isinstance(v, np.ndarray) and v.size > 1:
             code = f"pf[{len(self.per_follower)}, e]"
@@ -214,7 +223,7 @@ class Trace:
             else:
                 code = f"pv[{len(self.scalars)}]"
                 self.scalars.append(float(v))
-        self._slot[id(s)] = code
+        self._slot[id(s)] = (s, code)
         return code
 
 
@@ -224,11 +233,11 @@ def emit(outputs: Iterable[tuple[str, Sym]], leaves: Mapping[int, str], trace: T
     value is computed, so a target may also be read as a leaf). ``leaves`` maps ``id(leaf)`` to the code that
     reads it; temporaries are named ``prefix0``, ``prefix1``, …"""
     lines: list[str] = []
-    names: dict[int, str] = {}
+    names: dict[int, tuple[Sym, str]] = {}  # by id, the Sym kept: a temporary's id is not reused meanwhile
 
     def code(s: Sym) -> str:
         if id(s) in names:
-            return names[id(s)]
+            return names[id(s)][1]
         if s.op == "leaf":
             if id(s) not in leaves:
                 raise NotTraceable(f"an input of another phase of the tick ({s.args[0]}) is read here")
@@ -240,7 +249,7 @@ def emit(outputs: Iterable[tuple[str, Sym]], leaves: Mapping[int, str], trace: T
             expr = f"{args[0]} {s.op} {args[1]}"
         elif s.op in ("&", "|"):
             expr = f"{args[0]} {'and' if s.op == '&' else 'or'} {args[1]}"
-        elif s.op == "not":
+        elif s.op in ("not", "invert"):
             expr = f"not {args[0]}"
         elif s.op == "neg":
             expr = f"-{args[0]}"
@@ -248,10 +257,12 @@ def emit(outputs: Iterable[tuple[str, Sym]], leaves: Mapping[int, str], trace: T
             expr = f"{args[0]} * {args[0]}"
         elif s.op == "where":
             expr = f"{args[1]} if {args[0]} else {args[2]}"
+        elif s.op == "clip" and not all(a.is_known and np.ndim(a.known) == 0 for a in s.args[1:]):
+            expr = f"_min(_max({args[0]}, {args[1]}), {args[2]})"  # numpy's clip with array bounds: min(max())
         else:
             expr = f"{_CALL[s.op]}({', '.join(args)})"
         name = f"{prefix}{len(names)}"
-        names[id(s)] = name
+        names[id(s)] = (s, name)
         lines.append(f"{indent}{name} = {expr}")
         return name
 

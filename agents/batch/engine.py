@@ -233,9 +233,8 @@ def why_not_compiled(scenario: Scenario) -> str:
     if _kernels.UNCOMPILED:
         return _kernels.UNCOMPILED
     try:
-        _compiled.trace_tick(scenario.algorithm, _batched_params(scenario.params), n=scenario.graph.n,
-                             implicit=scenario.runtime.discretization == "implicit")
-    except Exception as exc:  # whatever stops the tracer: the numpy tick runs (and raises it)
+        _tick_program(scenario, _batched_params(scenario.params), scenario.runtime.discretization == "implicit")
+    except Exception as exc:  # whatever stops the tracer or the loader: the numpy tick runs (and raises it)
         return f"algorithm {scenario.algorithm.name}: {exc}"
     return ""
 
@@ -255,14 +254,18 @@ def to_compile(scenarios: Iterable[Scenario]) -> list[str]:
     return names
 
 
+def _tick_program(scenario: Scenario, p: Params, implicit: bool) -> tuple[Any, _compiled.TickProgram]:
+    program = _compiled.trace_tick(scenario.algorithm, p, implicit=implicit, n=scenario.graph.n)
+    return _compiled.load(program), program
+
+
 def _compiled_tick(scenario: Scenario, p: Params, implicit: bool) -> tuple[Any, _compiled.TickProgram] | None:
     if _kernels.UNCOMPILED:
         return None
     try:
-        program = _compiled.trace_tick(scenario.algorithm, p, implicit=implicit, n=scenario.graph.n)
+        return _tick_program(scenario, p, implicit)
     except Exception:  # see why_not_compiled
         return None
-    return _compiled.load(program), program
 
 
 def _compiled_ticks(c: _Tick, run: Any, program: _compiled.TickProgram) -> None:
@@ -310,6 +313,7 @@ def _numpy_ticks(c: _Tick) -> None:
     f_valid, l_valid = np.ascontiguousarray(fl.valid), np.ascontiguousarray(ll.valid)
     f_weight, l_weight = np.ascontiguousarray(fl.weight), np.ascontiguousarray(ll.weight)
     everybody_alive = True
+    shape = (*alive.shape, c.scenario.dim)
     held = None  # (leader, b, nbr, degree, obs, rate) of the previous tick
     for k in range(t.size):
         now = t[k]
@@ -327,11 +331,11 @@ def _numpy_ticks(c: _Tick) -> None:
                 moved = alg.rebase(state, held[0], held[1], lead_new, b_new, p)
                 state = {q: np.where(changed, moved[q], v) for q, v in state.items()}
         obs = alg.observe(state, lead_new, b_new, p)
-        shared = _c_arrays(obs[q] for q in alg.shared)
+        shared = _c_arrays((obs[q] for q in alg.shared), shape)
         nbr = dict(zip(alg.shared, _kernels.neighbour_sums(shared, fbox.values, heard_f, f_weight), strict=True))
         ds, u = alg.rhs(state, obs, nbr, lead_new, b_new, p)
-        if not np.isfinite(u.sum()):
-            bad = alive & ~np.isfinite(u.sum(axis=-1))
+        bad = alive & ~np.isfinite(u.sum(axis=-1))  # per follower, as an agent checks its own u
+        if bad.any():
             died[bad] = k
             alive &= ~bad
             everybody_alive = False
@@ -339,7 +343,7 @@ def _numpy_ticks(c: _Tick) -> None:
         held = (lead_new, b_new, nbr, degree, obs, ds)
         if c.slot_of[k] >= 0:
             last = {**state, **obs, "u": u}
-            _kernels.record(c.slot_of[k], _c_arrays(last[name] for name in alg.recorded), c.record, alive)
+            _kernels.record(c.slot_of[k], _c_arrays((last[name] for name in alg.recorded), shape), c.record, alive)
         # the messages of this tick: the followers' values go into the ring their copies are read from
         f_sent, f_after, f_delay, f_dup, f_delay2 = faults["followers"].plan(
             k, t, None if everybody_alive else alive[:, fl.src])
@@ -351,6 +355,8 @@ def _numpy_ticks(c: _Tick) -> None:
                 _kernels.post(k, now, dup > 0, dup, delay2, flight, 1)
 
 
-def _c_arrays(arrays: Iterable[np.ndarray]) -> tuple[np.ndarray, ...]:
-    """C-contiguous float arrays, as the compiled loops take them (a no-op for what numpy's arithmetic returns)."""
-    return tuple(np.ascontiguousarray(a, dtype=float) for a in arrays)
+def _c_arrays(arrays: Iterable[np.ndarray], shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    """C-contiguous float arrays of ``shape`` (an observation of shape ``(B, N, 1)`` broadcast), as the compiled
+    loops take them (a no-op for what numpy's arithmetic returns)."""
+    return tuple(np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape), dtype=float)
+                 for a in arrays)

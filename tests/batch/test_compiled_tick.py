@@ -4,7 +4,9 @@ tick (the plug-ins' functions on arrays): equal values, counts and divergences, 
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -141,18 +143,157 @@ def test_a_plug_in_using_every_traced_operation_runs_compiled_with_its_numpy_val
     assert one.name == two.name and one.scalars.tolist() != two.scalars.tolist()
 
 
-def test_the_compiled_helpers_round_as_numpy_does() -> None:
+def _same(got: float, want: float) -> bool:
+    return bool(np.array_equal(got, want, equal_nan=True) and np.signbit(got) == np.signbit(want))
+
+
+def test_the_compiled_helpers_round_as_numpy_does_on_arrays() -> None:
+    # signed zeros included: numpy's minimum / maximum give the second operand on a tie, its clip with number
+    # bounds keeps x (with array bounds it is maximum then minimum)
     program = _compiled.trace_tick(EVERY_OP, with_algorithm(scenarios.load("paper-first-order"), EVERY_OP).params,
                                    implicit=False, n=5)
     _compiled.load(program)
-    module = sys.modules[program.name]
-    edge = [0.0, -0.0, 1.5, -2.5, np.inf, -np.inf, np.nan, 1e-300, -1e308]
-    for x in edge:
-        for got, want in ((module._sign(x), np.sign(x)), (module._clip(x, -1.0, 1.0), np.clip(x, -1.0, 1.0))):
-            assert np.array_equal(got, want, equal_nan=True) and np.signbit(got) == np.signbit(want), x
-        for y in edge:
-            for got, want in ((module._min(x, y), np.minimum(x, y)), (module._max(x, y), np.maximum(x, y))):
-                assert np.array_equal(got, want, equal_nan=True), (x, y)
+    m = sys.modules[program.name]
+    edge = [0.0, -0.0, 1.5, -2.5, np.inf, -np.inf, np.nan, 1e-300, -1e308, 1.0, -1.0]
+    for n in (1, 64):
+        for x in edge:
+            xs = np.full(n, x)
+            assert _same(m._sign(x), np.sign(xs)[-1]), x
+            for y in edge:
+                ys = np.full(n, y)
+                assert _same(m._min(x, y), np.minimum(xs, ys)[-1]), (x, y)
+                assert _same(m._max(x, y), np.maximum(xs, ys)[-1]), (x, y)
+                for z in (0.0, -0.0, 1.0, np.nan):
+                    assert _same(m._clip(x, y, z), np.clip(xs, y, z)[-1]), (x, y, z)
+                    assert _same(m._min(m._max(x, y), z), np.clip(xs, ys, np.full(n, z))[-1]), (x, y, z)
+
+
+def _consensus_with(name: str, extra: Callable[[Any, Any, Any], Any], **fields: Any) -> Scenario:
+    """The consensus baseline with ``0.01 * extra(s, b, p)`` added to u (and more ``rhs`` outputs: ``fields``)."""
+    def rhs(s: Any, obs: Any, nbr: Any, leader: Any, b: Any, p: Any) -> tuple:
+        u = -p.k1 * (nbr["x"] + b * (s["x"] - leader["x0"])) + 0.01 * extra(s, b, p)
+        return {"x": u, **fields}, u
+
+    sc = scenarios.load("baseline-first-order")
+    algorithm = dataclasses.replace(sc.algorithm, name=name, rhs=rhs, observer_states=tuple(fields),
+                                    recorded=("x", "u", *fields))
+    return dataclasses.replace(sc, algorithm=algorithm)
+
+
+@pytest.mark.parametrize("case", ["max of -0", "min of -0", "clip of -0 (number bounds)", "clip (array bounds)",
+                                  "plain-number derivatives", "a branch on a gain"])
+def test_plug_ins_at_the_edges_of_numpy_s_rules_run_compiled_with_its_values(case: str) -> None:
+    cases = {  # found in review: each differed before the fix
+        "max of -0": lambda s, b, p: np.clip(1.0 / np.maximum(-b * p.k1, 0.0), -1.0, 1.0),
+        "min of -0": lambda s, b, p: np.clip(1.0 / np.minimum(b * p.k1, 0.0), -1.0, 1.0),
+        "clip of -0 (number bounds)": lambda s, b, p: np.clip(1.0 / np.clip(-b * p.k1, 0.0, 1.0), -1.0, 1.0),
+        "clip (array bounds)": lambda s, b, p: np.clip(1.0 / np.clip(-b * p.k1, 0.0 * b, b + 1.0), -1.0, 1.0),
+        "plain-number derivatives": lambda s, b, p: s["c"] - s["a"],
+        "a branch on a gain": lambda s, b, p: s["x"] if p.k1 > 1 else -s["x"],
+    }
+    fields = {"a": 0.5, "c": 1.5, "e": 2.5, "g": 3.5} if case == "plain-number derivatives" else {}
+    sc = _consensus_with("edge", cases[case], **fields)
+    assert why_not_compiled(sc) == ""
+    grid = merge_run(sc, {}, 1.0)["t"]
+    compiled = simulate_batch(sc, [FaultModel()], [0], duration=1.0, grid=grid, compiled=True)
+    _assert_same_runs(compiled, simulate_batch(sc, [FaultModel()], [0], duration=1.0, grid=grid, compiled=False))
+    if fields:
+        assert [float(compiled.followers[q][-1, 0, 0, 0]) for q in fields] == pytest.approx([0.5, 1.5, 2.5, 3.5])
+
+
+@pytest.mark.parametrize(("extra", "why"), [
+    (lambda s, b, p: (s["x"] > 0) + (b >= 0), r"arithmetic \(\+\) on a traced boolean"),
+    (lambda s, b, p: -(s["x"] > 0), r"arithmetic \(neg\) on a traced boolean"),
+    (lambda s, b, p: np.logical_and(b, s["x"]), "of a traced number"),
+    (lambda s, b, p: np.where(s["x"], 1.0, 0.0), "not a traced boolean"),
+], ids=["bool + bool", "-bool", "logical_and of numbers", "where on a number"])
+def test_numpy_s_boolean_rules_are_not_traced_but_named(extra: Callable[[Any, Any, Any], Any], why: str) -> None:
+    sc = _consensus_with("booleans", extra)
+    assert re.search(why, why_not_compiled(sc)), why_not_compiled(sc)
+
+
+def test_the_numpy_tick_stops_a_follower_whose_own_u_overflows() -> None:
+    # Found in review: the numpy tick first tested u.sum() over the whole batch, where huge values of opposite
+    # signs cancel. Each follower is checked on its own now, as an agent checks its u.
+    def observe(s: Any, leader: Any, b: Any, p: Any) -> dict:
+        return {"x": s["x"]}
+
+    def rhs(s: Any, obs: Any, nbr: Any, leader: Any, b: Any, p: Any) -> tuple:
+        return {"x": p.k1 * s["x"]}, p.k1 * s["x"]
+
+    huge = Algorithm("huge", 1, leader_fields=("x0",), shared=("x",), observer_states=(), observe=observe, rhs=rhs,
+                     recorded=("x", "u"))
+    base = _scenario("plane-random-20", {"plausible": np.inf}, {"k1": 1e308})
+    x = np.zeros((20, 2))
+    for q in range(4):  # followers q, q + 4, ... cancel in numpy's pairwise sum over the batch
+        for m, sign in enumerate((1, -1, 1, -1, 0)):
+            x[q + 4 * m] = sign
+    sc = dataclasses.replace(base, algorithm=huge, x_init=x)
+    grid = merge_run(sc, {}, 0.1)["t"]
+    runs = {c: simulate_batch(sc, [FaultModel()], [0], duration=0.1, grid=grid, compiled=c) for c in (True, False)}
+    assert (runs[False].died[0, :16] == 0).all()  # u = [+-1e308, +-1e308]: its own sum overflows at tick 0
+    _assert_same_runs(runs[True], runs[False])
+
+
+def test_an_observation_of_one_component_is_sent_and_recorded_in_every_component() -> None:
+    # Found in review: in 2-D an observation that depends on b only has shape (B, N, 1) in numpy; the numpy tick
+    # sent and recorded one component of it (and read past the array for the second)
+    def observe(s: Any, leader: Any, b: Any, p: Any) -> dict:
+        return {"x": s["x"], "flag": b * 2.0}
+
+    def rhs(s: Any, obs: Any, nbr: Any, leader: Any, b: Any, p: Any) -> tuple:
+        u = -p.k1 * (nbr["x"] + b * (s["x"] - leader["x0"])) + 0.01 * nbr["flag"]
+        return {"x": u}, u
+
+    narrow = Algorithm("narrow", 1, leader_fields=("x0",), shared=("x", "flag"), observer_states=(),
+                       observe=observe, rhs=rhs, recorded=("x", "u", "flag"))
+    sc = dataclasses.replace(_scenario("plane-random-20", {}, {}), algorithm=narrow)
+    grid = merge_run(sc, {}, 1.0)["t"]
+    runs = {c: simulate_batch(sc, [FaultModel()], [0], duration=1.0, grid=grid, compiled=c) for c in (True, False)}
+    flag = runs[False].followers["flag"][-1, 0]
+    assert np.array_equal(flag[:, 0], flag[:, 1]) and set(flag.ravel()) <= {0.0, 2.0}
+    _assert_same_runs(runs[True], runs[False])
+
+
+def test_a_tick_that_cannot_be_loaded_runs_in_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    def unwritable(program: _compiled.TickProgram) -> Any:
+        raise OSError("no writable directory for the compiled tick (a test)")
+
+    monkeypatch.setattr(_compiled, "load", unwritable)
+    sc = _scenario("baseline-first-order", {}, {})
+    assert "no writable directory" in why_not_compiled(sc)
+    runs = simulate_batch(sc, [FaultModel()], [0], duration=0.5, grid=merge_run(sc, {}, 0.5)["t"])
+    assert not runs.compiled and np.isfinite(runs.followers["x"]).all()
+
+
+def test_threads_loading_one_tick_at_once_get_the_same_module(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("LFTRACK_KERNEL_DIR", str(tmp_path / "kernels"))
+    sc = scenarios.load("paper-second-order")
+    program = _compiled.trace_tick(sc.algorithm, sc.params, implicit=True, n=sc.graph.n)
+    _compiled._LOADED.pop(program.name, None)
+    barrier, got = threading.Barrier(6), []
+
+    def load() -> None:
+        barrier.wait()
+        got.append(_compiled.load(program))
+
+    threads = [threading.Thread(target=load) for _ in range(6)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(got) == 6 and all(run is got[0] for run in got)
+    assert (tmp_path / "kernels" / f"{program.name}.py").read_text() == program.source
+
+
+def test_a_shared_kernel_directory_someone_else_may_write_in_is_refused(tmp_path: Path) -> None:
+    folder = tmp_path / "shared"
+    folder.mkdir(mode=0o777)
+    folder.chmod(0o777)
+    with pytest.raises(OSError, match="not this user's own"):
+        _compiled._private(folder)
+    assert _compiled._private(tmp_path / "mine") == tmp_path / "mine"
 
 
 def _branchy(s: Any, obs: Any, nbr: Any, leader: Any, b: Any, p: Any) -> tuple:

@@ -22,8 +22,12 @@ HERE = Path(__file__).parent
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The Docker tests last (a stable sort: the order within each part is kept)."""
+    """The Docker tests last (a stable sort: the order within each part is kept), and with two test workers
+    (pytest-xdist, ``--dist loadgroup``) one after the other, on one."""
     items.sort(key=lambda item: HERE in Path(str(item.path)).parents)
+    for item in items:
+        if HERE in Path(str(item.path)).parents:
+            item.add_marker(pytest.mark.xdist_group("docker"))
 
 
 def _build_status() -> Path | None:

@@ -15,6 +15,14 @@ from lftrack.agents.testing.netns import NetnsLab, NetnsUnavailable, check_avail
 from lftrack.scenarios import Scenario
 
 RATE_HZ = 100.0  # pinned here, so these timings do not move with the shipped scenario's tick
+HERE = Path(__file__).parent
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """With two test workers (pytest-xdist, ``--dist loadgroup``) the labs run one after the other, on one."""
+    for item in items:
+        if HERE in Path(str(item.path)).parents:
+            item.add_marker(pytest.mark.xdist_group("netns"))
 
 
 @pytest.fixture(scope="session")
