@@ -111,6 +111,11 @@ class Sym:
     def __array__(self, *args: Any, **kwargs: Any) -> np.ndarray:
         raise NotTraceable("a traced value used as a numpy array")
 
+    def __getattr__(self, name: str) -> Any:  # only for what a Sym does not have
+        if name.startswith("__"):
+            raise AttributeError(name)  # numpy's protocol lookups (__array_interface__, ...) must see it absent
+        raise NotTraceable(f".{name} of a traced value (array methods and reductions are not traced)")
+
     def __getitem__(self, key: Any) -> Sym:
         raise NotTraceable("indexing a traced value (the tick is traced element by element)")
 

@@ -17,6 +17,10 @@ The leader is :class:`~lftrack.agents.runtime.agent.LeaderCore`'s Euler recursio
 the batch: it hears nobody, so faults cannot change it). A message costs one tick at least (the one-tick
 staleness of real agents).
 
+The tick has two forms with the same results: compiled (:mod:`._compiled`: the plug-in's functions traced once
+into scalar code, the whole tick one numba function; the default) and numpy (the plug-in's functions called on
+the arrays, as above; for plug-ins the tracer cannot follow, and where numba is missing: :func:`why_not_compiled`).
+
 What cannot be batched (:func:`unbatchable`): tick jitter, clock offsets, crashes, different tick rates, and
 algorithms with ``refresh`` or ``neighbour_view`` (per-sender views): those run on the agent runner.
 """
@@ -358,5 +362,5 @@ def _numpy_ticks(c: _Tick) -> None:
 def _c_arrays(arrays: Iterable[np.ndarray], shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
     """C-contiguous float arrays of ``shape`` (an observation of shape ``(B, N, 1)`` broadcast), as the compiled
     loops take them (a no-op for what numpy's arithmetic returns)."""
-    return tuple(np.ascontiguousarray(a if a.shape == shape else np.broadcast_to(a, shape), dtype=float)
+    return tuple(np.ascontiguousarray(a if np.shape(a) == shape else np.broadcast_to(a, shape), dtype=float)
                  for a in arrays)

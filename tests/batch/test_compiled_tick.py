@@ -307,24 +307,39 @@ def test_a_plug_in_the_tracer_cannot_follow_runs_its_numpy_tick() -> None:
     consensus = scenarios.load("baseline-first-order")
     branchy = dataclasses.replace(consensus.algorithm, name="branchy", rhs=_branchy)
     sc = dataclasses.replace(consensus, algorithm=branchy)
-    assert "branch" in why_not_compiled(sc)
+    assert why_not_compiled(sc) == "algorithm branchy: .any of a traced value (array methods and reductions are not " \
+                                   "traced)"
     grid = merge_run(sc, {}, 1.0)["t"]
     runs = simulate_batch(sc, [FaultModel()], [0], duration=1.0, grid=grid)
     assert not runs.compiled and np.isfinite(runs.followers["x"]).all()
-    with pytest.raises(ValueError, match=r"cannot be compiled.*branch"):
+    with pytest.raises(ValueError, match=r"cannot be compiled.*\.any of a traced value"):
         simulate_batch(sc, [FaultModel()], [0], duration=1.0, grid=grid, compiled=True)
+
+
+def test_the_cli_says_which_tick_runs_in_numpy_and_why(capsys: pytest.CaptureFixture[str]) -> None:
+    from lftrack.agents.cli import _compile_notice
+
+    consensus = scenarios.load("baseline-first-order")
+    branchy = dataclasses.replace(consensus, algorithm=dataclasses.replace(consensus.algorithm, name="branchy",
+                                                                           rhs=_branchy))
+    _compile_notice("sweep", [consensus, branchy])
+    err = capsys.readouterr().err
+    assert "algorithm branchy: .any of a traced value (array methods and reductions are not traced): its tick " \
+           "runs in numpy" in err
+    assert "consensus-first-order:" not in err
 
 
 @pytest.mark.parametrize(("expression", "what"), [
     (lambda x: x**3, "power 3"),
+    (lambda x: 1.0 if x > 0 else 0.0, r"a branch \(if / and / or\) on a traced value"),
     (lambda x: x[0], "indexing"),
     (lambda x: np.exp(x), "numpy.exp"),
-    (lambda x: x.sum(), "sum"),
+    (lambda x: x.sum(), r"\.sum of a traced value"),
     (lambda x: float(x), "float"),
     (lambda x: np.array([1.0]) * x, "ndarray"),
 ])
 def test_what_the_tracer_cannot_follow_is_refused_by_name(expression: Callable[[Sym], Any], what: str) -> None:
-    with pytest.raises((NotTraceable, AttributeError), match=what):
+    with pytest.raises(NotTraceable, match=what):
         expression(Sym("leaf", ("x",)))
 
 
