@@ -372,7 +372,9 @@ deadline = time.monotonic() + 60.0  # until f1's subscription is known here (a l
 while not publisher.matching_status and time.monotonic() < deadline:
     time.sleep(0.05)
 print("matched" if publisher.matching_status else "unmatched", flush=True)
-payloads = [bytes.fromhex(p) for p in sys.stdin.read().split()]  # sent once the run reaches the attack
+payloads = [bytes.fromhex(p) for p in sys.stdin.readline().split()]  # loaded before the attack
+print("loaded", flush=True)
+sys.stdin.readline()  # "go": the run has reached the attack
 started = time.monotonic()
 for payload in payloads:  # bounded: the loop ends by itself
     publisher.put(payload)
@@ -391,8 +393,10 @@ def test_a_flood_of_20000_messages(tmp_path: Path, reference: dict[str, float]) 
     every agent miss ticks for about a second, the adaptive gains jump, and the tail error rose 2-4x in measured
     runs (a flood on a key nobody subscribes to, pure attacker CPU, already 2.6x). No check inside an agent can
     give back CPU time; Zenoh's TLS and access control (secure mode) keep the attacker from connecting at all.
-    The attacker starts with the run and floods from its stdin at t = 23 s: started at the attack and at nice 19
-    (as it was), on a busy machine it got no CPU before the run had ended, and none of its messages was counted."""
+    The attacker starts with the run, takes the payloads on its stdin before the attack and floods at t = 23 s:
+    started at the attack and at nice 19 (as it was), on a busy machine it got no CPU before the run had ended,
+    and none of its messages was counted; with the payloads made at the attack, on two busy test workers, the
+    20 000 messages did not all leave before the run ended (2026-12-24)."""
     flood = 20_000
     out = tmp_path / "run"
     live = LiveRun(out).start()
@@ -407,9 +411,15 @@ def test_a_flood_of_20000_messages(tmp_path: Path, reference: dict[str, float]) 
                                         keys.data_key(run, "leader", "f1")], stdin=subprocess.PIPE,
                                        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
             assert flooder.stdout is not None and flooder.stdout.readline().strip() == "matched"
+            # made and handed over before the attack (stamps 100 s ahead of it): at the attack only the puts remain,
+            # which a loaded machine can still spread over the rest of the run
+            payloads = [leader_payload(run, 10**9 + k, ATTACK_AT + 100.0 + k, x0=50.0).hex() for k in range(flood)]
+            assert flooder.stdin is not None
+            flooder.stdin.write(" ".join(payloads) + "\n")
+            flooder.stdin.flush()
+            assert flooder.stdout.readline().strip() == "loaded"
             start = a.wait_sim(ATTACK_AT - 1.0)
-            payloads = [leader_payload(run, 10**9 + k, start + 100.0 + k, x0=50.0).hex() for k in range(flood)]
-            stdout, stderr = flooder.communicate(" ".join(payloads), timeout=120)
+            stdout, stderr = flooder.communicate("go\n", timeout=120)
             assert flooder.returncode == 0, stderr
             took = float(stdout.split()[-1])
             ended = a.sim_now()  # on a loaded machine the attacker may still be putting when the run ends
