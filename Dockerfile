@@ -115,9 +115,11 @@ RUN python -c 'import matplotlib.pyplot'
 ENTRYPOINT ["lftrack"]
 CMD ["--help"]
 
-# Last: the only layers that change with the source. The batched engine's loops are compiled once here (numba's
-# cache in the user's home), so that a batched run in a container does not start by compiling them (~15 s).
-# numba reads a cache only where it may write: run as another user or read-only, a container compiles them again.
+# Last: the only layers that change with the source. The batched engine's loops, and its compiled tick of the paper's
+# first-order algorithm, are compiled once here (numba's cache, and the generated module in ~/.cache/lftrack/kernels),
+# so that a batched run in a container does not start by compiling them (~15-25 s); other algorithms compile on
+# first use. numba reads a cache only where it may write: run as another user or read-only, a container compiles
+# them again (in every process).
 COPY --from=pkg /pkgroot/ /opt/venv/
 RUN lftrack run paper-first-order --virtual --engine batch --duration 0.05 --out /tmp/warm >/dev/null \
  && rm -rf /tmp/warm
