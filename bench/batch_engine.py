@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from lftrack import scenarios
-from lftrack.agents.batch import _kernels, analyse_runs, engine, simulate_batch
+from lftrack.agents.batch import analyse_runs, engine, simulate_batch
 from lftrack.agents.runtime.results import merge_run
 from lftrack.agents.runtime.virtual import simulate_virtual
 from lftrack.agents.sweep import sweep
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{what}: wall {wall:.2f} s, cpu {cpu:.2f} s, load {_load()}", file=sys.stderr)
         return out
 
-    was_cached = _kernels.cached()
+    was_cached = not engine.to_compile([sc])
     wall, cpu, _ = _timed(lambda: engine.warm_up(sc))
     print(f"batched engine's loops {'loaded from the disk cache' if was_cached else 'compiled (first use here)'}: "
           f"wall {wall:.2f} s, cpu {cpu:.2f} s (not in the table)", file=sys.stderr)

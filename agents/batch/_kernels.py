@@ -270,14 +270,15 @@ def neighbour_sums(fields: tuple, values: np.ndarray, heard: np.ndarray,
     return out
 
 
-def cached() -> bool:
+def cached(numpy_tick: bool = True) -> bool:
     """Whether the loops were compiled on this machine before (their disk cache exists): else the first batched
-    run compiles them (~10-20 s). Best effort: False when numba keeps no cache here."""
+    run compiles them (~10-20 s). The compiled tick holds its own copy of the loops and calls only :func:`drain`
+    from Python; the numpy tick calls them all (``numpy_tick``). Best effort: False when numba keeps no cache here."""
     if numba is None:
         return True  # nothing to compile
     try:
         return all(os.path.exists(k._cache._cache_file._index_path)
-                   for k in (receive, drain, post, send, record, neighbour_sums))
+                   for k in ((receive, drain, post, send, record, neighbour_sums) if numpy_tick else (drain,)))
     except AttributeError:  # caching off (no writable location), or numba's internals moved
         return False
 

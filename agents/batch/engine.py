@@ -248,12 +248,13 @@ def to_compile(scenarios: Iterable[Scenario]) -> list[str]:
     numba's disk cache yet; best effort, as :func:`._kernels.cached`)."""
     if _kernels.UNCOMPILED:
         return []
-    names = []
+    names, numpy_tick = [], False
     for sc in scenarios:
         run = _compiled_tick(sc, _batched_params(sc.params), sc.runtime.discretization == "implicit")
+        numpy_tick |= run is None
         if run is not None and not _compiled.cached(run[1]) and sc.algorithm.name not in names:
             names.append(sc.algorithm.name)
-    if not _kernels.cached():
+    if not _kernels.cached(numpy_tick):
         names.append("the loops over links")
     return names
 

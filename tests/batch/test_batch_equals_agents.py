@@ -220,15 +220,21 @@ def test_bursts_duplicates_and_jitter_have_the_distribution_of_the_agent_runner(
     _same_mean(batch, agents)
 
 
-def test_the_compiled_loops_are_cached_on_disk_once_warmed_up() -> None:
-    # The CLI says when a run is about to compile them (the first use on a machine) from this answer.
-    from lftrack.agents.batch import _kernels
-    from lftrack.agents.batch.engine import warm_up
+def test_the_compiled_loops_are_cached_on_disk_once_warmed_up(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    # The CLI says when a run is about to compile (the first use on a machine) from to_compile's answer. A fresh
+    # kernel directory: the tick is compiled here, whatever ran before in this process or on this machine.
+    from lftrack.agents.batch import _compiled, _kernels
+    from lftrack.agents.batch.engine import to_compile, warm_up
 
     if not _kernels.caching():
         pytest.skip("numba keeps no disk cache here (no writable cache directory): every process compiles")
-    warm_up(_load("paper-second-order"))
-    assert _kernels.cached()
+    monkeypatch.setenv("LFTRACK_KERNEL_DIR", str(tmp_path / "kernels"))
+    monkeypatch.setattr(_compiled, "_LOADED", {})
+    sc = _load("paper-second-order")
+    assert to_compile([sc]) in (["second-order"], ["second-order", "the loops over links"])
+    warm_up(sc)
+    assert to_compile([sc]) == []
 
 
 def test_what_cannot_be_batched_is_named() -> None:
