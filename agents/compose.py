@@ -36,7 +36,8 @@ from pathlib import Path
 
 from lftrack import scenarios
 from lftrack.agents.runtime.command import agent_command, host_command
-from lftrack.agents.runtime.host import group_mesh, groups_of
+from lftrack.agents.runtime.grouping import traffic
+from lftrack.agents.runtime.host import group_mesh, host_groups
 from lftrack.agents.secure import COORDINATOR
 from lftrack.scenarios import Scenario
 
@@ -141,8 +142,8 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
     certificates were made for (their ``run.json``) unless ``run`` fixes it; no router profile.
 
     ``per_container`` > 1: services ``host1``, ``host2``, ... each run that many agents (``lftrack host``,
-    :func:`~lftrack.agents.runtime.host.groups_of`) on one Zenoh session (not with ``secure``: a container would
-    need the keys of several agents).
+    :func:`~lftrack.agents.runtime.host.host_groups`, neighbours together) on one Zenoh session (not with
+    ``secure``: a container would need the keys of several agents).
 
     ``swarm``: the same stack for ``docker stack deploy`` (Docker Swarm, which spans machines and shares no
     volumes): no ``build``/``depends_on``/router profile (the stack format has none; agents and collector retry
@@ -164,7 +165,7 @@ def render(scenario: Scenario, *, scenario_ref: str, run: str | None = None, spe
     run = RUN_ENV_DEFAULT if run is None and not secure else run
     scheme = "tls" if secure else "tcp"
     speed = speed or scenario.runtime.speed
-    groups = groups_of(scenario.agent_ids, per_container)
+    groups = host_groups(scenario.agent_ids, per_container, links=traffic(scenario))
     hosted = per_container > 1
     service = {g[0]: f"host{k + 1}" if hosted else g[0] for k, g in enumerate(groups)}
     agents = list(service.values())  # the services that run agents

@@ -6,9 +6,12 @@ slots count as late; metrics.json ``network.agents.*.on_time_fraction``, weighte
 the CPU the agent processes used while the run went on (user + system, sampled from /proc, start-up and shutdown
 left out) in cores, per agent per simulated second and per tick, and in all (start-up included). The
 process-per-agent baseline (K = 1) runs in the same command, so results compare as ratios.
-For each K the largest N tried with >= 98% of ticks on time is reported (every N given is run).
+For each K the largest N tried with >= 98% of ticks on time is reported (every N given is run). The hosts'
+agents are grouped as the launcher groups them (neighbours together, ``grouping.py``); ``--grouping order`` takes
+them in scenario order instead, ``both`` runs each N both ways, one after the other.
 
     python bench/agent_host.py [--duration 10] [--baseline 26] [--hosts 2:50,100,150 --hosts 0:100,200]
+        [--grouping graph|order|both]
         --hosts K:N1,N2,...   K agents per process (0: "auto", one host per core), follower counts to try
 """
 
@@ -28,6 +31,7 @@ from typing import Any
 from ticks import _dump, measure
 
 from lftrack import scenarios
+from lftrack.agents.runtime.grouping import cut, traffic
 from lftrack.agents.runtime.host import host_groups
 
 
@@ -84,30 +88,34 @@ class _Sampler(threading.Thread):
         return (c2 - c1) / (t2 - t1)
 
 
-def one(tmp: Path, followers: int, per_process: int | str, duration: float) -> dict[str, Any]:
+def one(tmp: Path, followers: int, per_process: int | str, duration: float, grouping: str = "graph") -> \
+        dict[str, Any]:
     scenario = random_scenario(tmp, followers)
-    processes = len(host_groups(scenario.agent_ids, per_process))
+    links = traffic(scenario) if grouping == "graph" else None  # "order": the groups of the scenario's order
+    groups = host_groups(scenario.agent_ids, per_process, links=links)
     load = os.getloadavg()[0]
     cpu, wall = _children_cpu(), time.monotonic()
     sampler = _Sampler()
     sampler.start()
-    out = tmp / f"n{followers}-k{per_process}"
+    out = tmp / f"n{followers}-k{per_process}-{grouping}"
     try:
-        row = measure(scenario, out, duration, agents_per_process=per_process)
+        row = measure(scenario, out, duration, groups=groups)
     finally:
         sampler.done.set()
     cpu, wall = _children_cpu() - cpu, time.monotonic() - wall
     t0 = json.loads((out / "metrics.json").read_text())["launcher"]["t0"]
     steady = sampler.rate(t0 + 1.0, t0 + duration - 0.5)  # the run itself, without start-up and shutdown
     ticks_per_s = row["achieved_ratio"] * row["agents"] * row["rate_hz"]
-    return {**row, "followers": followers, "per_process": per_process, "processes": processes,
+    return {**row, "followers": followers, "per_process": per_process, "processes": len(groups), "grouping": grouping,
+            "messages_between_hosts": cut(groups, traffic(scenario)) / sum(traffic(scenario).values()),
             "cpu_s_total": cpu, "wall_s": wall, "cpu_rate": steady,
             "cpu_per_agent_per_sim_s": steady / row["agents"], "cpu_us_per_tick": 1e6 * steady / ticks_per_s,
             "load_before": load, "load_after": os.getloadavg()[0]}
 
 
 def _print(row: dict[str, Any]) -> None:
-    print(f"| {row['followers']} | {row['per_process']} | {row['processes']} | {100 * row['on_time_fraction']:.2f}% |"
+    print(f"| {row['followers']} | {row['per_process']} | {row['processes']} | {row['grouping']} |"
+          f" {100 * row['messages_between_hosts']:.0f}% | {100 * row['on_time_fraction']:.2f}% |"
           f" {100 * row['worst_agent_on_time']:.2f}% | {row['achieved_ratio']:.3f} | {row['cpu_rate']:.2f} |"
           f" {1e3 * row['cpu_per_agent_per_sim_s']:.1f} | {row['cpu_us_per_tick']:.0f} | {row['cpu_s_total']:.1f} |"
           f" {row['load_before']:.1f} / {row['load_after']:.1f} |", flush=True)
@@ -118,23 +126,28 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--baseline", default="25", help="follower counts for one process per agent ('' to skip)")
     p.add_argument("--hosts", action="append", default=[], help="K:N1,N2,... (K = 0: auto)")
+    p.add_argument("--grouping", default="graph", help="graph (the launcher's: neighbours together), order (the"
+                   " scenario's order), or both (alternated per N)")
     p.add_argument("--json")
     args = p.parse_args()
+    groupings = ["graph", "order"] if args.grouping == "both" else [args.grouping]
     plans = [(1, args.baseline)] + [tuple(h.split(":", 1)) for h in args.hosts]
     results: dict[str, Any] = {"rows": [], "largest_n_98pct": {}}
-    print("| followers N | agents / process K | processes | on time | worst agent | achieved / nominal |"
+    print("| followers N | agents / process K | processes | grouping | messages between hosts | on time | worst agent |"
+          " achieved / nominal |"
           " CPU cores used | CPU ms per agent per sim s | CPU µs per tick | CPU s in all | load 1 min before / after |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp_name:
         for k_text, counts in plans:
             k: int | str = "auto" if str(k_text) == "0" else int(k_text)
             best = 0
             for n in (int(v) for v in counts.split(",") if v):
-                row = one(Path(tmp_name), n, k, args.duration)
-                results["rows"].append(row)
-                _print(row)
-                if row["on_time_fraction"] >= 0.98:
-                    best = max(best, n)
+                for grouping in groupings:
+                    row = one(Path(tmp_name), n, k, args.duration, grouping)
+                    results["rows"].append(row)
+                    _print(row)
+                    if row["on_time_fraction"] >= 0.98 and grouping == groupings[0]:
+                        best = max(best, n)
             results["largest_n_98pct"][str(k)] = best
             print(f"K = {k}: largest N with >= 98% of ticks on time: {best} followers", flush=True)
     if args.json:

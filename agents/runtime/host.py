@@ -10,8 +10,9 @@ last of them would start ``K`` ticks' work late. An agent that ends (the run's e
 token and subscriptions as a process that exits would. Zenoh delivers a publication to the subscribers of its own
 session, so hosted neighbours talk through the same session (``tests/transport/test_zenoh_link.py`` checks it).
 
-The launcher groups agents per process (:func:`groups_of`) and connects the hosts' sessions along the graph
-(:func:`group_mesh`); ``lftrack compose --agents-per-container`` groups them per container the same way.
+The launcher groups agents per process (:func:`host_groups`: neighbours together where it can, so that few messages
+cross between hosts) and connects the hosts' sessions along the graph (:func:`group_mesh`); ``lftrack compose
+--agents-per-container`` groups them per container the same way.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from lftrack.agents.runtime.grouping import Traffic, grouped
 from lftrack.agents.runtime.process import (
     EXIT_STOPPED_EARLY,
     AgentOptions,
@@ -52,15 +54,21 @@ def groups_of(agent_ids: Sequence[str], per_process: int) -> list[list[str]]:
     return [ids[k:k + per_process] for k in range(0, len(ids), per_process)]
 
 
-def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: int | None = None) -> list[list[str]]:
-    """The processes of a run: :func:`groups_of` ``per_process``; ``"auto"``: one process per agent up to
-    :data:`ALONE_UP_TO` agents, else one process per core (``cores``, default ``os.cpu_count()``)."""
+def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: int | None = None,
+                links: Traffic | None = None) -> list[list[str]]:
+    """The processes of a run: groups of ``per_process`` agents (:func:`groups_of`'s sizes); ``"auto"``: one
+    process per agent up to :data:`ALONE_UP_TO` agents, else one process per core (``cores``, default
+    ``os.cpu_count()``). With ``links`` (:func:`~lftrack.agents.runtime.grouping.traffic`), the agents of a group
+    are chosen along the graph (:func:`~lftrack.agents.runtime.grouping.grouped`), else in scenario order."""
     if per_process == "auto":
         n, cores = len(agent_ids), cores or os.cpu_count() or 1
         per_process = 1 if n <= ALONE_UP_TO else math.ceil(n / cores)
     if isinstance(per_process, str):
         raise ValueError(f"agents per process must be an integer >= 1 or 'auto', got {per_process!r}")
-    return groups_of(agent_ids, per_process)
+    groups = groups_of(agent_ids, per_process)
+    if links is None or len(groups) == 1 or per_process == 1:
+        return groups
+    return grouped(agent_ids, [len(g) for g in groups], links)
 
 
 def spread_ticks(agents: Sequence[AgentOptions]) -> list[AgentOptions]:

@@ -32,6 +32,7 @@ from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.command import agent_command, agent_scenario_file, host_command, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.deaths import mark_deaths, summary
+from lftrack.agents.runtime.grouping import traffic
 from lftrack.agents.runtime.host import group_mesh, host_groups, link_group_logs, per_agent
 from lftrack.agents.runtime.process import LAUNCHER_PID_ENV, START_TOKEN_ENV
 from lftrack.agents.runtime.results import write_distributed_run
@@ -181,7 +182,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
     ``run`` is the run id (default a fresh one); ``config`` and ``cfg`` are zenoh settings for every session;
     ``secure`` runs it with mutual TLS and access control (:func:`launch`). ``agents_per_process`` (an integer or
     ``"auto"``) or explicit ``groups`` put several agents in one process (:mod:`~lftrack.agents.runtime.host`)."""
-    groups = groups or host_groups(scenario.agent_ids, agents_per_process)
+    groups = groups or host_groups(scenario.agent_ids, agents_per_process, links=traffic(scenario))
     speed = speed or scenario.runtime.speed
     duration = duration or scenario.duration
     run = keys.validate_run_id(run) if run is not None else keys.new_run_id()

@@ -17,6 +17,8 @@ from compose_testkit import unavailable
 from lftrack import scenarios
 from lftrack.agents.cli import main
 from lftrack.agents.compose import compose_file
+from lftrack.agents.runtime.grouping import traffic
+from lftrack.agents.runtime.host import host_groups
 
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE_FILE = REPO / "docker-compose.yml"
@@ -99,15 +101,17 @@ def test_docker_compose_accepts_the_file() -> None:
 
 @pytest.mark.parametrize("per_container", [2, 4, 7])
 def test_agents_grouped_per_container(per_container: int) -> None:
-    """``--agents-per-container K``: services host1.. run `lftrack host` for K agents each (every agent once, in
-    scenario order); hosts dial each host holding a neighbour once, the collector dials and waits for every host."""
+    """``--agents-per-container K``: services host1.. run `lftrack host` for K agents each (every agent once,
+    neighbours together: the launcher's groups); hosts dial each host holding a neighbour once, the collector dials
+    and waits for every host."""
     scenario = scenarios.load("plane-random-20")
     text = compose_file("plane-random-20", per_container=per_container)
     services = _services(text)
     hosts = [s for s in services if s not in ("collector", "router")]
     assert hosts == [f"host{k + 1}" for k in range(-(-len(scenario.agent_ids) // per_container))]
     members = {h: re.search(r'--agents, "?([a-z0-9,]+)"?,', services[h]).group(1).split(",") for h in hosts}
-    assert [a for h in hosts for a in members[h]] == list(scenario.agent_ids)
+    assert sorted(a for h in hosts for a in members[h]) == sorted(scenario.agent_ids)
+    assert [members[h] for h in hosts] == host_groups(scenario.agent_ids, per_container, links=traffic(scenario))
     assert all(len(m) <= per_container for m in members.values())
     assert "lftrack host " in text and "lftrack agent " not in text and "--id," not in text
     where = {a: h for h, m in members.items() for a in m}

@@ -7,6 +7,7 @@ import pytest
 from lftrack import scenarios
 from lftrack.agents.cli import build_parser
 from lftrack.agents.runtime.command import agent_command, host_command
+from lftrack.agents.runtime.grouping import cut, grouped, traffic
 from lftrack.agents.runtime.host import ALONE_UP_TO, group_mesh, groups_of, host_groups, per_agent
 from lftrack.agents.runtime.launch import mesh
 
@@ -32,6 +33,64 @@ def test_auto_is_one_process_per_agent_for_small_runs_else_one_per_core() -> Non
     assert len(groups) == 2 and [a for g in groups for a in g] == ids
     with pytest.raises(ValueError, match="auto"):
         host_groups(ids, "many")
+
+
+def _clique(names: list[str]) -> dict[frozenset[str], int]:
+    return {frozenset((a, b)): 2 for i, a in enumerate(names) for b in names[i + 1:]}
+
+
+def test_two_cliques_joined_by_one_link_are_cut_at_that_link() -> None:
+    left, right = [f"a{k}" for k in range(6)], [f"b{k}" for k in range(6)]
+    links = {**_clique(left), **_clique(right), frozenset(("a5", "b0")): 2}
+    ids = [a for pair in zip(left, right, strict=True) for a in pair]  # interleaved: scenario order cuts badly
+    groups = grouped(ids, [6, 6], links)
+    assert sorted(map(sorted, groups)) == [left, right] and cut(groups, links) == 2
+    assert cut(groups_of(ids, 6), links) > 2 * 9
+    assert all(g == [a for a in ids if a in g] for g in groups)  # each group in scenario order
+
+
+def _swap_gain(groups: list[list[str]], links: dict[frozenset[str], int]) -> int:
+    """The most messages between groups that swapping one pair of agents would save (brute force)."""
+    base, best = cut(groups, links), 0
+    for i, g in enumerate(groups):
+        for h in groups[i + 1:]:
+            for a in g:
+                for b in h:
+                    swapped = [[b if x == a else a if x == b else x for x in grp] for grp in groups]
+                    best = max(best, base - cut(swapped, links))
+    return best
+
+
+@pytest.mark.parametrize("name", ["plane-random-20", "paper-first-order", "paper-second-order"])
+@pytest.mark.parametrize("k", [2, 3, 7])
+def test_graph_groups_keep_the_sizes_and_cut_fewer_messages(name: str, k: int) -> None:
+    scenario = scenarios.load(name)
+    ids, links = scenario.agent_ids, traffic(scenario)
+    order = groups_of(ids, k)
+    groups = host_groups(ids, k, links=links)
+    assert [len(g) for g in groups] == [len(g) for g in order]
+    assert sorted(a for g in groups for a in g) == sorted(ids)
+    assert cut(groups, links) <= cut(order, links)
+    assert _swap_gain(groups, links) == 0  # no swap of two agents between groups cuts more
+    assert host_groups(ids, k, links=links) == groups  # deterministic
+    assert host_groups(ids, 1, links=links) == [[a] for a in ids]
+
+
+def test_graph_groups_of_a_random_graph_cut_far_fewer_messages() -> None:
+    scenario = PLANE
+    links = traffic(scenario)
+    assert sum(links.values()) == 2 * len(scenario.graph.edges) + int((scenario.graph.b > 0).sum())
+    order, groups = groups_of(scenario.agent_ids, 7), host_groups(scenario.agent_ids, 7, links=links)
+    assert cut(groups, links) < 0.75 * cut(order, links), (cut(groups, links), cut(order, links))
+
+
+def test_bad_groups_are_refused() -> None:
+    with pytest.raises(ValueError, match="add up"):
+        grouped(["a", "b"], [1], {})
+    with pytest.raises(ValueError, match="add up"):
+        grouped(["a", "b"], [2, 0], {})
+    with pytest.raises(ValueError, match="join two of the agents"):
+        grouped(["a", "b"], [1, 1], {frozenset(("a", "z")): 1})
 
 
 def _links(dials: dict[str, list[str]]) -> set[frozenset[str]]:
