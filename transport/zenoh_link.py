@@ -27,6 +27,10 @@ express one costs a frame and a write of its own (1.3-1.6x the CPU of a put pace
 bursts); :meth:`ZenohTransport.reliable_publish` (telemetry) uses ``BLOCK`` at ``DATA_LOW``, a separate queue that
 cannot starve estimates.
 
+Estimates for the session's own subscriptions (an agent host's neighbours) skip zenoh: :meth:`ZenohTransport.publish`
+hands them to those subscriptions itself (:class:`_LocalRoutes`), and puts them on the wire only while a subscriber
+of another session matches the key (a publisher to remote sessions only, with a matching listener).
+
 Pitfalls: fork worker processes before opening sessions; close every transport (a callback
 subscriber owns a non-daemon thread that hangs interpreter exit; an exit hook closes
 forgotten transports as a last resort).
@@ -215,7 +219,7 @@ class _Resources:
 
     def __init__(self, session: zenoh.Session, *, owns_session: bool = True) -> None:
         self.session, self.owns_session = session, owns_session
-        self.publishers: dict[str, zenoh.Publisher] = {}
+        self.publishers: dict[str, _Estimate] = {}  # estimates (publish)
         self.reliable: dict[str, zenoh.Publisher] = {}
         self.bulk: dict[str, zenoh.Publisher] = {}
         self.subscribers: list[Any] = []  # subscribers and queryables
@@ -330,6 +334,56 @@ class _Handoff:
                 self._loop.call_exception_handler({"message": "zenoh handler failed", "exception": exc})
 
 
+class _LocalRoutes:
+    """The subscriptions of one session, shared by its transports (:meth:`ZenohTransport.share`): estimates published
+    in the session are handed to them here, without a zenoh ``put``.
+
+    An agent host's neighbours mostly talk inside one session. Through zenoh, each such message costs a ``put``
+    (routing, and a release and re-take of the GIL, behind any zenoh thread waiting for it) and a callback with a
+    ``Sample``; handed over here it is one Python call, to the same hand-off to the subscriber's loop, with the same
+    key and bytes, inside the publish as zenoh does it. Estimates are still put on the wire when a subscriber
+    elsewhere matches their key (:class:`_Estimate`)."""
+
+    def __init__(self) -> None:
+        self._routes: list[tuple[object, zenoh.KeyExpr, Callable[[str, bytes], None]]] = []
+        self._of: dict[str, tuple[Callable[[str, bytes], None], ...]] = {}
+
+    def add(self, owner: object, key_expr: str, deliver: Callable[[str, bytes], None]) -> None:
+        self._routes.append((owner, zenoh.KeyExpr(key_expr), deliver))
+        self._of.clear()
+
+    def drop(self, owner: object) -> None:
+        self._routes = [r for r in self._routes if r[0] is not owner]
+        self._of.clear()
+
+    def of(self, key: str) -> tuple[Callable[[str, bytes], None], ...]:
+        """The subscriptions matching the concrete ``key``, in the order they were made."""
+        found = self._of.get(key)
+        if found is None:
+            found = self._of[key] = tuple(d for _, expr, d in self._routes if expr.intersects(key))
+        return found
+
+
+class _Estimate:
+    """A publisher of estimates to other sessions only, and whether any subscriber there matches its key (kept up
+    to date by a matching listener; read before each put, which is skipped while none does)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.publisher = session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE, **_ESTIMATE_QOS)
+        self.remote = True  # until the listener and the first status say otherwise: never miss a subscriber
+        self.listener = self.publisher.declare_matching_listener(_direct(self._matching))
+        self.remote = bool(self.publisher.matching_status.matching)
+
+    def _matching(self, status: zenoh.MatchingStatus) -> None:  # zenoh thread: a plain store
+        self.remote = bool(status.matching)
+
+    def undeclare(self) -> None:
+        try:
+            self.listener.undeclare()
+        finally:
+            self.publisher.undeclare()
+
+
 def _direct(callback: Any) -> zenoh.handlers.Callback[Any]:
     """``callback`` run on the zenoh thread that received the sample (``indirect=False``).
 
@@ -345,12 +399,13 @@ class ZenohTransport:
 
     def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop, *,
                  max_payload: int = DEFAULT_MAX_PAYLOAD, owns_session: bool = True,
-                 handoff: _Handoff | None = None) -> None:
+                 handoff: _Handoff | None = None, routes: _LocalRoutes | None = None) -> None:
         """Wrap an open session (use :meth:`open`); the transport owns and closes it (not a :meth:`share`)."""
         if isinstance(max_payload, bool) or not isinstance(max_payload, int) or max_payload < 0:
             raise ValueError(f"max_payload must be an int >= 0, got {max_payload!r}")
         self._loop, self._max_payload = loop, max_payload
         self._handoff = handoff or _Handoff(loop)  # liveliness changes, one wake-up per batch
+        self._routes = routes or _LocalRoutes()  # the session's subscriptions, for its own estimates
         self._res = _Resources(session, owns_session=owns_session)
         self._finalizer = weakref.finalize(self, self._res.release)
         self._closed = False
@@ -377,7 +432,7 @@ class ZenohTransport:
         """
         self._check_open("share")
         return ZenohTransport(self._res.session, self._loop, max_payload=self._max_payload, owns_session=False,
-                              handoff=self._handoff)
+                              handoff=self._handoff, routes=self._routes)
 
     @property
     def closed(self) -> bool:
@@ -402,8 +457,22 @@ class ZenohTransport:
         self._bytes_out += len(payload)
 
     def publish(self, key: str, payload: bytes) -> None:
-        """Send latest-value data (DROP under congestion, priority DATA_HIGH)."""
-        self._put(self._res.publishers, key, payload, _ESTIMATE_QOS)
+        """Send latest-value data (DROP under congestion, priority DATA_HIGH): to the subscriptions of this session
+        directly (:class:`_LocalRoutes`), on the wire only while a subscriber elsewhere matches ``key``."""
+        self._check_open("publish")
+        out = self._res.publishers.get(key)
+        try:
+            if out is None:
+                validate_key_expr(key, wildcards=False)
+                out = self._res.publishers[key] = _Estimate(self._res.session, key)
+            for deliver in self._routes.of(key):
+                deliver(key, payload)
+            if out.remote:
+                out.publisher.put(payload)
+        except zenoh.ZError as exc:
+            raise BrokenTransportError(f"zenoh refused to publish on {key!r}: {exc}") from None
+        self._published += 1
+        self._bytes_out += len(payload)
 
     def reliable_publish(self, key: str, payload: bytes) -> None:
         """Send data that must not be dropped (BLOCK under congestion, priority DATA_LOW)."""
@@ -467,7 +536,11 @@ class ZenohTransport:
                 size = len(payload)  # before copying: an oversize payload is never copied
                 push(str(sample.key_expr), payload.to_bytes() if size <= limit else OversizePayload(size))
 
+        def on_local(key: str, payload: bytes) -> None:  # an estimate of this session (loop thread)
+            push(key, payload if len(payload) <= limit else OversizePayload(len(payload)))
+
         self._declare(lambda: self._res.session.declare_subscriber(key_expr, _direct(on_sample)), key_expr)
+        self._routes.add(self, key_expr, on_local)
 
     def declare_token(self, key: str) -> None:
         """Hold a liveliness token on ``key`` until :meth:`close`."""
@@ -508,6 +581,7 @@ class ZenohTransport:
             return
         self._closed = True
         _OPEN.discard(self)
+        self._routes.drop(self)
         self._finalizer()
 
     def _deliver(self, handler: Handler, key: str, payload: bytes) -> None:

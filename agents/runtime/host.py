@@ -7,8 +7,9 @@ telemetry file. Keys, payloads and timing are those of an agent process, so its 
 difference. The hosted agents' tick grids are spread over a period (agent ``j`` of ``K`` is shifted by ``j / K``
 of a period, :attr:`~lftrack.agents.runtime.loop.TickPlan.phase`): ticking all at the same instant on one loop, the
 last of them would start ``K`` ticks' work late. An agent that ends (the run's end, divergence) undeclares its
-token and subscriptions as a process that exits would. Zenoh delivers a publication to the subscribers of its own
-session, so hosted neighbours talk through the same session (``tests/transport/test_zenoh_link.py`` checks it).
+token and subscriptions as a process that exits would. Hosted neighbours talk through their one session: an estimate
+for a subscription of the same session is handed to it without a zenoh ``put``, and goes on the wire too while a
+subscriber in another session matches its key (``ZenohTransport.publish``; ``tests/transport/test_zenoh_link.py``).
 
 The launcher groups agents per process (:func:`host_groups`: neighbours together where it can, so that few messages
 cross between hosts) and connects the hosts' sessions along the graph (:func:`group_mesh`); ``lftrack compose

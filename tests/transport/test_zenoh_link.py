@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 from transport_testkit import Recorder
 
+from lftrack.transport.base import OversizePayload
 from lftrack.transport.errors import BrokenTransportError, ClosedTransportError
 from lftrack.transport.keys import alive_key, alive_pattern, data_key, inbox_key
 from lftrack.transport.zenoh_link import (
@@ -191,6 +192,54 @@ async def test_shares_of_a_session_hold_their_own_tokens_and_subscriptions() -> 
         f2.close()
         host.close()
         other.close()
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(60)
+async def test_estimates_inside_a_session_skip_the_wire_while_no_subscriber_elsewhere_matches() -> None:
+    """Hosted neighbours: an estimate for a subscription of the same session is handed over without a zenoh put
+    (same key, same bytes, delivered once, never inside ``publish``); it goes on the wire as soon as another
+    session subscribes to its key, and stops when that subscriber is gone. A closed share hears nothing more."""
+    loop = asyncio.get_running_loop()
+    endpoint = free_tcp_endpoint()
+    host = ZenohTransport.open(ZenohOptions(listen=[endpoint], max_payload=64), loop)
+    f1, f2 = host.share(), host.share()
+    other = ZenohTransport.open(ZenohOptions(listen=[free_tcp_endpoint()], connect=[endpoint]), loop)
+    key = data_key("z", "f1", "f2")
+    try:
+        inbox, tap = Recorder(), Recorder()
+        f2.subscribe(inbox_key("z", "f2"), inbox)
+        f1.publish(key, b"first")
+        assert inbox.calls == []  # not inside publish
+        await inbox.wait(lambda calls: bool(calls))
+        assert inbox.calls == [(key, b"first")]
+        assert f1._res.publishers[key].remote is False  # no subscriber elsewhere: no put
+
+        other.subscribe("lftrack/z/**", tap)  # a tap on every stream of the run, in another session
+        await tap.wait(lambda calls: bool(calls), poke=lambda: f1.publish(key, b"seen"))
+        assert f1._res.publishers[key].remote is True
+        assert set(tap.calls) == {(key, b"seen")}
+        assert inbox.calls[1:] == [(key, b"seen")] * (len(inbox.calls) - 1)  # once per publish, never twice
+        assert len(inbox.calls) - 1 == f1.statistics().published - 1
+
+        other.close()
+        deadline = time.monotonic() + 20
+        while f1._res.publishers[key].remote and time.monotonic() < deadline:
+            await asyncio.sleep(0.05)
+        assert f1._res.publishers[key].remote is False
+        heard = len(inbox.calls)
+        f1.publish(key, bytes(65))  # over max_payload: the subscriber gets its size only, as from the wire
+        await inbox.wait(lambda calls: len(calls) > heard)
+        assert isinstance(inbox.calls[-1][1], OversizePayload) and inbox.calls[-1][1].size == 65
+
+        f2.close()
+        heard = len(inbox.calls)
+        f1.publish(key, b"after")
+        await asyncio.sleep(0.2)
+        assert len(inbox.calls) == heard
+    finally:
+        for t in (f1, f2, other, host):
+            t.close()
 
 
 EXIT_SCRIPT = """
