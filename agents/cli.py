@@ -42,7 +42,7 @@ from lftrack.agents.cli_network import (
     config_file,
     zenoh_options,
 )
-from lftrack.agents.cli_output import print_health, print_status
+from lftrack.agents.cli_output import layout_line, print_health, print_status
 from lftrack.agents.runlock import RunDirError
 from lftrack.scenarios import ScenarioError
 
@@ -176,6 +176,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                              config=config_file(args), cfg=args.cfg, secure=args.secure,
                              agents_per_process=args.agents_per_process)
     print(summary_table(metrics))
+    if (layout := layout_line(metrics.get("launcher", {}))) is not None:
+        print(layout)
     dev = metrics.get("deviation_from_ideal", {}).get("x", {})
     if dev:
         print(f"deviation from the ideal run of the same tick: x max {dev['max']:.3e}, rms {dev['rms']:.3e}")

@@ -1,11 +1,12 @@
-"""What the commands print after a run: its health warnings and a status other than ``complete``."""
+"""What the commands print after a run: its health warnings, a status other than ``complete``, how its agents were
+laid out in processes."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
-__all__ = ["print_health", "print_status"]
+__all__ = ["layout_line", "print_health", "print_status"]
 
 
 def print_status(out: Path) -> None:
@@ -23,3 +24,13 @@ def print_health(metrics: dict[str, Any]) -> None:
     print(f"health: {len(warnings)} warning(s), see report.md" if warnings else "health: OK, no warnings")
     for w in warnings:
         print(f"  warning ({w['code']}): {w['message']}")
+
+
+def layout_line(launcher: dict[str, Any]) -> str | None:
+    """How a real run's agents shared processes (``metrics["launcher"]``), when some did: ``None`` otherwise."""
+    groups = launcher.get("groups") or []
+    if len(groups) == sum(map(len, groups)):
+        return None
+    return (f"layout: {sum(map(len, groups))} agents in {len(groups)} processes (up to {max(map(len, groups))} "
+            f"each, neighbours together); {100 * launcher.get('between_processes', 0.0):.0f}% of the messages "
+            "go between processes")

@@ -32,7 +32,7 @@ from lftrack.agents.rundir import RunDir, scenario_record
 from lftrack.agents.runtime.command import agent_command, agent_scenario_file, host_command, python_command
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.deaths import mark_deaths, summary
-from lftrack.agents.runtime.grouping import traffic
+from lftrack.agents.runtime.grouping import cut, traffic
 from lftrack.agents.runtime.host import group_mesh, host_groups, link_group_logs, per_agent
 from lftrack.agents.runtime.process import LAUNCHER_PID_ENV, START_TOKEN_ENV
 from lftrack.agents.runtime.results import write_distributed_run
@@ -199,7 +199,10 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
             raise RuntimeError(f"no telemetry from {sorted(set(scenario.agent_ids) - set(ticked))}"
                                + (f" ({summary(deaths)})" if deaths else "") + f"; see {out / 'logs'}"
                                + "".join("\n" + _log_tail(out / "logs" / f"{d['agent']}.log") for d in deaths))
-        extra = {"launcher": {**seen, "speed": speed, "run": run, "processes": len(groups)}, "deaths": deaths}
+        links = traffic(scenario)
+        between = cut(groups, links) / max(sum(links.values()), 1)  # of the messages per tick
+        extra = {"launcher": {**seen, "speed": speed, "run": run, "processes": len(groups), "groups": groups,
+                              "between_processes": between}, "deaths": deaths}
         try:
             metrics = write_distributed_run(rundir, scenario, records, kind="run", duration=duration, speed=speed,
                                             extra=extra)

@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 
 from lftrack import scenarios
+from lftrack.agents.cli_output import layout_line
+from lftrack.agents.runtime.grouping import cut, traffic
 from lftrack.agents.runtime.launch import run_to_dir
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.testing.soundness import assert_sound
@@ -55,6 +57,14 @@ def test_a_mixed_run_of_hosts_and_processes_is_sound(tmp_path: Path) -> None:
     groups = [["leader", "f1", "f2"], ["f3"], ["f4", "f5"]]
     metrics = run_to_dir(scenario, tmp_path / "run", speed=1.0, duration=10.0, groups=groups)
     assert _processes(tmp_path / "run") == 3
+    launcher = metrics["launcher"]
+    assert launcher["groups"] == groups
+    links = traffic(scenario)
+    assert launcher["between_processes"] == cut(groups, links) / sum(links.values()) > 0
+    assert layout_line(launcher) == ("layout: 6 agents in 3 processes (up to 3 each, neighbours together); "
+                                     f"{100 * launcher['between_processes']:.0f}% of the messages go between "
+                                     "processes")
+    assert layout_line({**launcher, "groups": [[a] for a in scenario.agent_ids]}) is None
     assert_sound(tmp_path / "run", min_delivery=0.9)  # the links' injected loss is allowed for
     faults = metrics["network"]["links"]
     assert sum(c["lost"] for c in faults.values()) > 0  # the faults were applied by the hosted agents too
