@@ -32,5 +32,4 @@ def layout_line(launcher: dict[str, Any]) -> str | None:
     if len(groups) == sum(map(len, groups)):
         return None
     return (f"layout: {sum(map(len, groups))} agents in {len(groups)} processes (up to {max(map(len, groups))} "
-            f"each, neighbours together); {100 * launcher.get('between_processes', 0.0):.0f}% of the messages "
-            "go between processes")
+            f"each); {100 * launcher.get('between_processes', 0.0):.0f}% of the messages go between processes")

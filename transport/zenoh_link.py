@@ -44,6 +44,7 @@ import logging
 import os
 import socket
 import threading
+import time
 import weakref
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -346,36 +347,72 @@ class _LocalRoutes:
 
     def __init__(self) -> None:
         self._routes: list[tuple[object, zenoh.KeyExpr, Callable[[str, bytes], None]]] = []
-        self._of: dict[str, tuple[Callable[[str, bytes], None], ...]] = {}
+        self._of: dict[str, list[tuple[object, Callable[[str, bytes], None]]]] = {}  # per key: (owner, deliver)
+        self._delivers: dict[str, tuple[Callable[[str, bytes], None], ...]] = {}
+        self.closed = False  # the session is closed (its owner closed): shares can no longer publish
 
     def add(self, owner: object, key_expr: str, deliver: Callable[[str, bytes], None]) -> None:
-        self._routes.append((owner, zenoh.KeyExpr(key_expr), deliver))
-        self._of.clear()
+        expr = zenoh.KeyExpr(key_expr)
+        self._routes.append((owner, expr, deliver))
+        for key, found in self._of.items():  # keys already resolved: only those the new subscription matches
+            if expr.intersects(key):
+                found.append((owner, deliver))
+                self._delivers[key] = tuple(d for _, d in found)
 
     def drop(self, owner: object) -> None:
         self._routes = [r for r in self._routes if r[0] is not owner]
-        self._of.clear()
+        for key, found in self._of.items():
+            if any(o is owner for o, _ in found):
+                found[:] = [(o, d) for o, d in found if o is not owner]
+                self._delivers[key] = tuple(d for _, d in found)
+
+    def close(self) -> None:
+        self.closed = True
+        self._routes, self._of, self._delivers = [], {}, {}
 
     def of(self, key: str) -> tuple[Callable[[str, bytes], None], ...]:
         """The subscriptions matching the concrete ``key``, in the order they were made."""
-        found = self._of.get(key)
+        found = self._delivers.get(key)
         if found is None:
-            found = self._of[key] = tuple(d for _, expr, d in self._routes if expr.intersects(key))
+            self._of[key] = [(o, d) for o, expr, d in self._routes if expr.intersects(key)]
+            found = self._delivers[key] = tuple(d for _, d in self._of[key])
         return found
 
 
 class _Estimate:
-    """A publisher of estimates to other sessions only, and whether any subscriber there matches its key (kept up
-    to date by a matching listener; read before each put, which is skipped while none does)."""
+    """A publisher of estimates to other sessions only, and whether any subscriber there matches its key.
+
+    A matching listener keeps :attr:`remote` up to date (a plain store on a zenoh thread); :meth:`wanted` is read
+    before each put, which is skipped while no subscriber elsewhere matches. The status is trusted only
+    :data:`SETTLE` s after the declaration: a client's router answers a few ms later (before that it says no
+    match), and a peer's declarations may still be on their way; until then every estimate is put."""
+
+    SETTLE = 1.0  # s
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.publisher = session.declare_publisher(key, allowed_destination=zenoh.Locality.REMOTE, **_ESTIMATE_QOS)
-        self.remote = True  # until the listener and the first status say otherwise: never miss a subscriber
-        self.listener = self.publisher.declare_matching_listener(_direct(self._matching))
-        self.remote = bool(self.publisher.matching_status.matching)
+        self._lock = threading.Lock()
+        self._heard = False  # the listener spoke: its word is newer than any status read here
+        self.remote = True
+        try:
+            self.listener = self.publisher.declare_matching_listener(_direct(self._matching))
+            status = bool(self.publisher.matching_status.matching)
+        except zenoh.ZError:
+            with suppress(zenoh.ZError):
+                self.publisher.undeclare()
+            raise
+        with self._lock:
+            if not self._heard:
+                self.remote = status
+        self._settled = time.monotonic() + self.SETTLE
 
-    def _matching(self, status: zenoh.MatchingStatus) -> None:  # zenoh thread: a plain store
-        self.remote = bool(status.matching)
+    def _matching(self, status: zenoh.MatchingStatus) -> None:  # zenoh thread
+        with self._lock:
+            self._heard, self.remote = True, bool(status.matching)
+
+    def wanted(self) -> bool:
+        """Whether to put an estimate on the wire now."""
+        return self.remote or time.monotonic() < self._settled
 
     def undeclare(self) -> None:
         try:
@@ -460,6 +497,8 @@ class ZenohTransport:
         """Send latest-value data (DROP under congestion, priority DATA_HIGH): to the subscriptions of this session
         directly (:class:`_LocalRoutes`), on the wire only while a subscriber elsewhere matches ``key``."""
         self._check_open("publish")
+        if self._routes.closed:
+            raise BrokenTransportError(f"cannot publish on {key!r}: the session is closed")
         out = self._res.publishers.get(key)
         try:
             if out is None:
@@ -467,7 +506,7 @@ class ZenohTransport:
                 out = self._res.publishers[key] = _Estimate(self._res.session, key)
             for deliver in self._routes.of(key):
                 deliver(key, payload)
-            if out.remote:
+            if out.wanted():
                 out.publisher.put(payload)
         except zenoh.ZError as exc:
             raise BrokenTransportError(f"zenoh refused to publish on {key!r}: {exc}") from None
@@ -581,7 +620,10 @@ class ZenohTransport:
             return
         self._closed = True
         _OPEN.discard(self)
-        self._routes.drop(self)
+        if self._res.owns_session:
+            self._routes.close()
+        else:
+            self._routes.drop(self)
         self._finalizer()
 
     def _deliver(self, handler: Handler, key: str, payload: bytes) -> None:

@@ -61,7 +61,7 @@ def test_a_mixed_run_of_hosts_and_processes_is_sound(tmp_path: Path) -> None:
     assert launcher["groups"] == groups
     links = traffic(scenario)
     assert launcher["between_processes"] == cut(groups, links) / sum(links.values()) > 0
-    assert layout_line(launcher) == ("layout: 6 agents in 3 processes (up to 3 each, neighbours together); "
+    assert layout_line(launcher) == ("layout: 6 agents in 3 processes (up to 3 each); "
                                      f"{100 * launcher['between_processes']:.0f}% of the messages go between "
                                      "processes")
     assert layout_line({**launcher, "groups": [[a] for a in scenario.agent_ids]}) is None

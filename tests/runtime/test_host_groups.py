@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from lftrack import scenarios
 from lftrack.agents.cli import build_parser
 from lftrack.agents.runtime.command import agent_command, host_command
-from lftrack.agents.runtime.grouping import cut, grouped, traffic
+from lftrack.agents.runtime.grouping import EXACT_UP_TO, cut, grouped, traffic
 from lftrack.agents.runtime.host import ALONE_UP_TO, group_mesh, groups_of, host_groups, per_agent
 from lftrack.agents.runtime.launch import mesh
 
@@ -79,9 +81,40 @@ def test_graph_groups_keep_the_sizes_and_cut_fewer_messages(name: str, k: int) -
 def test_graph_groups_of_a_random_graph_cut_far_fewer_messages() -> None:
     scenario = PLANE
     links = traffic(scenario)
-    assert sum(links.values()) == 2 * len(scenario.graph.edges) + int((scenario.graph.b > 0).sum())
+    rate = scenario.runtime.rate_hz  # messages per second: one per tick each way between followers, one from the leader
+    assert sum(links.values()) == rate * (2 * len(scenario.graph.edges) + int((scenario.graph.b > 0).sum()))
     order, groups = groups_of(scenario.agent_ids, 7), host_groups(scenario.agent_ids, 7, links=links)
     assert cut(groups, links) < 0.75 * cut(order, links), (cut(groups, links), cut(order, links))
+
+
+def test_large_runs_are_grouped_by_the_bounded_search() -> None:
+    """Beyond EXACT_UP_TO agents the swaps look at the likely candidates only: sizes kept, every agent once, still
+    far fewer messages between groups than scenario order."""
+    from lftrack.agents.core.graph import random_connected
+
+    g = random_connected(EXACT_UP_TO + 50, (EXACT_UP_TO + 50) // 2, seed=4)
+    ids = ["leader", *g.ids]
+    links = {frozenset((g.ids[i], g.ids[j])): 2.0 for i, j, _ in g.edges} | {frozenset(("leader", "f1")): 1.0}
+    order = groups_of(ids, 60)
+    groups = grouped(ids, [len(x) for x in order], links)
+    assert [len(x) for x in groups] == [len(x) for x in order]
+    assert sorted(a for x in groups for a in x) == sorted(ids)
+    grown = grouped(ids, [len(x) for x in order], links, max_swaps=0)
+    assert cut(groups, links) < cut(grown, links) < 0.6 * cut(order, links)
+
+
+def test_traffic_counts_each_agents_own_tick_rate(tmp_path) -> None:
+    text = Path(scenarios.shipped()["paper-first-order"]).read_text()
+    path = tmp_path / "rates.toml"
+    path.write_text(text + "\n[runtime.rates]\nf1 = 400.0\n")
+    scenario = scenarios.load(path)
+    rate, links = scenario.runtime.rate_hz, traffic(scenario)
+    assert scenario.runtime.rate_of("f1") == 400.0 != rate
+    g = scenario.graph
+    for i, j, _ in g.edges:
+        a, b = g.ids[i], g.ids[j]
+        assert links[frozenset((a, b))] == scenario.runtime.rate_of(a) + scenario.runtime.rate_of(b)
+    assert all(links[frozenset(("leader", f))] == rate for f, b in zip(g.ids, g.b, strict=True) if b > 0)
 
 
 def test_bad_groups_are_refused() -> None:

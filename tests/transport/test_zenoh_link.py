@@ -25,6 +25,7 @@ from lftrack.transport.zenoh_link import (
     TUNED_CONFIG,
     ZenohOptions,
     ZenohTransport,
+    _Estimate,
     free_tcp_endpoint,
 )
 
@@ -213,7 +214,10 @@ async def test_estimates_inside_a_session_skip_the_wire_while_no_subscriber_else
         assert inbox.calls == []  # not inside publish
         await inbox.wait(lambda calls: bool(calls))
         assert inbox.calls == [(key, b"first")]
-        assert f1._res.publishers[key].remote is False  # no subscriber elsewhere: no put
+        estimate = f1._res.publishers[key]
+        assert estimate.remote is False and estimate.wanted()  # no subscriber elsewhere, but not settled yet
+        await asyncio.sleep(_Estimate.SETTLE)
+        assert not estimate.wanted()  # settled: no put
 
         other.subscribe("lftrack/z/**", tap)  # a tap on every stream of the run, in another session
         await tap.wait(lambda calls: bool(calls), poke=lambda: f1.publish(key, b"seen"))
@@ -237,8 +241,35 @@ async def test_estimates_inside_a_session_skip_the_wire_while_no_subscriber_else
         f1.publish(key, b"after")
         await asyncio.sleep(0.2)
         assert len(inbox.calls) == heard
+        host.close()  # the session's owner: its shares can no longer talk, not even to each other
+        with pytest.raises(BrokenTransportError, match="session is closed"):
+            f1.publish(key, b"gone")
     finally:
         for t in (f1, f2, other, host):
+            t.close()
+
+
+@pytest.mark.asyncio
+@pytest.mark.timeout(60)
+async def test_a_fresh_client_sessions_first_estimates_reach_a_subscriber_behind_the_router() -> None:
+    """In client mode the router tells a new publisher about matching subscribers a few ms after it is declared
+    (until then the status says none): the estimates of a host's first tick must go on the wire all the same."""
+    loop = asyncio.get_running_loop()
+    endpoint = free_tcp_endpoint()
+    router = ZenohTransport.open(ZenohOptions(listen=[endpoint], cfg=['mode:"router"']), loop)
+    client = ZenohOptions(mode="client", connect=[endpoint], cfg=["listen/endpoints:[]"])
+    sub, pub = ZenohTransport.open(client, loop), ZenohTransport.open(client, loop)
+    try:
+        inbox = Recorder()
+        sub.subscribe(inbox_key("z", "f2"), inbox)
+        await asyncio.sleep(1.0)  # the subscription has reached the router
+        sent = {data_key("z", f"f{k}", "f2"): b"first %d" % k for k in range(3, 33)}  # 30 new keys at once
+        for key, payload in sent.items():
+            pub.publish(key, payload)
+        await inbox.wait(lambda calls: len(calls) >= len(sent))
+        assert sorted(inbox.calls) == sorted(sent.items())
+    finally:
+        for t in (pub, sub, router):
             t.close()
 
 
