@@ -28,6 +28,7 @@ Traffic = Mapping[frozenset[str], float]
 EXACT_UP_TO = 400  # agents: every pair of agents of two groups is tried before the improvement stops
 CANDIDATES = 8  # per pair of groups, the agents that would gain most on each side
 LARGE_SWAPS = 100  # beyond: swaps at most
+_TINY = 1e-9  # a swap must cut more than this (messages per second): rounding cannot make a swap and its reverse pay
 
 
 def traffic(scenario: Scenario) -> dict[frozenset[str], float]:
@@ -113,7 +114,7 @@ def _best_pair(ids: list[str], where: dict[str, int], weights: dict[str, dict[in
                nbr: dict[str, dict[str, float]]) -> tuple[str, str] | None:
     """The best swap of all (None if none cuts any): a swap that cuts messages moves at least one agent with a link
     out of its group, so ``a`` runs over those only."""
-    best, pair = 0.0, None
+    best, pair = _TINY, None
     for a in ids:
         if len(weights[a]) > 1 or where[a] not in weights[a]:
             for b in ids:
@@ -134,7 +135,7 @@ def _likely_pair(ids: list[str], where: dict[str, int], weights: dict[str, dict[
         for h in w:
             if h != g:
                 toward.setdefault((g, h), []).append((w[h] - w.get(g, 0), -k, a))
-    best, pair = 0.0, None
+    best, pair = _TINY, None
     for (g, h), movers in sorted(toward.items()):
         ours = [a for _, _, a in heapq.nlargest(CANDIDATES, movers)]
         theirs = heapq.nlargest(CANDIDATES, members[h], key=lambda b: weights[b].get(g, 0) - weights[b].get(h, 0))

@@ -200,7 +200,7 @@ def run_to_dir(scenario: Scenario, out: Path, *, speed: float | None = None, dur
                                + (f" ({summary(deaths)})" if deaths else "") + f"; see {out / 'logs'}"
                                + "".join("\n" + _log_tail(out / "logs" / f"{d['agent']}.log") for d in deaths))
         links = traffic(scenario)
-        between = cut(groups, links) / max(sum(links.values()), 1)  # of the messages per tick
+        between = cut(groups, links) / max(sum(links.values()), 1)  # the share of the messages per second
         extra = {"launcher": {**seen, "speed": speed, "run": run, "processes": len(groups), "groups": groups,
                               "between_processes": between}, "deaths": deaths}
         try:
