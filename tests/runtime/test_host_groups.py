@@ -103,7 +103,7 @@ def test_large_runs_are_grouped_by_the_bounded_search() -> None:
     assert cut(groups, links) < cut(grown, links) < 0.6 * cut(order, links)
 
 
-def test_traffic_counts_each_agents_own_tick_rate(tmp_path) -> None:
+def test_traffic_counts_each_agents_own_tick_rate(tmp_path: Path) -> None:
     text = Path(scenarios.shipped()["paper-first-order"]).read_text()
     path = tmp_path / "rates.toml"
     path.write_text(text + "\n[runtime.rates]\nf1 = 400.0\n")
