@@ -91,8 +91,8 @@ class _Sampler(threading.Thread):
 def one(tmp: Path, followers: int, per_process: int | str, duration: float, grouping: str = "graph") -> \
         dict[str, Any]:
     scenario = random_scenario(tmp, followers)
-    links = traffic(scenario) if grouping == "graph" else None  # "order": the groups of the scenario's order
-    groups = host_groups(scenario.agent_ids, per_process, links=links)
+    links = traffic(scenario)
+    groups = host_groups(scenario.agent_ids, per_process, links=links if grouping == "graph" else None)
     load = os.getloadavg()[0]
     cpu, wall = _children_cpu(), time.monotonic()
     sampler = _Sampler()
@@ -107,7 +107,7 @@ def one(tmp: Path, followers: int, per_process: int | str, duration: float, grou
     steady = sampler.rate(t0 + 1.0, t0 + duration - 0.5)  # the run itself, without start-up and shutdown
     ticks_per_s = row["achieved_ratio"] * row["agents"] * row["rate_hz"]
     return {**row, "followers": followers, "per_process": per_process, "processes": len(groups), "grouping": grouping,
-            "messages_between_hosts": cut(groups, traffic(scenario)) / sum(traffic(scenario).values()),
+            "messages_between_hosts": cut(groups, links) / sum(links.values()),
             "cpu_s_total": cpu, "wall_s": wall, "cpu_rate": steady,
             "cpu_per_agent_per_sim_s": steady / row["agents"], "cpu_us_per_tick": 1e6 * steady / ticks_per_s,
             "load_before": load, "load_after": os.getloadavg()[0]}
@@ -126,8 +126,9 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--baseline", default="25", help="follower counts for one process per agent ('' to skip)")
     p.add_argument("--hosts", action="append", default=[], help="K:N1,N2,... (K = 0: auto)")
-    p.add_argument("--grouping", default="graph", help="graph (the launcher's: neighbours together), order (the"
-                   " scenario's order), or both (alternated per N)")
+    p.add_argument("--grouping", default="graph", choices=["graph", "order", "both"],
+                   help="graph (the launcher's: neighbours together), order (the scenario's order), or both "
+                        "(alternated per N)")
     p.add_argument("--json")
     args = p.parse_args()
     groupings = ["graph", "order"] if args.grouping == "both" else [args.grouping]
