@@ -4,12 +4,15 @@ Every hosted agent is :func:`~lftrack.agents.runtime.process.serve_agent` over i
 (:meth:`~lftrack.transport.zenoh_link.ZenohTransport.share`): its own inbox subscription, liveliness token,
 start listener, faults (:class:`~lftrack.transport.faults.FaultyTransport` on its outgoing links), tick plan and
 telemetry file. Keys, payloads and timing are those of an agent process, so its neighbours cannot tell the
-difference. The hosted agents' tick grids are spread over a period (agent ``j`` of ``K`` is shifted by ``j / K``
-of a period, :attr:`~lftrack.agents.runtime.loop.TickPlan.phase`): ticking all at the same instant on one loop, the
-last of them would start ``K`` ticks' work late. An agent that ends (the run's end, divergence) undeclares its
-token and subscriptions as a process that exits would. Hosted neighbours talk through their one session: an estimate
-for a subscription of the same session is handed to it without a zenoh ``put``, and goes on the wire too while a
-subscriber in another session matches its key (``ZenohTransport.publish``; ``tests/transport/test_zenoh_link.py``).
+difference. The hosted agents' tick grids are spread over a period in up to :data:`SLOTS` phases (agent ``j`` of
+``K`` at phase ``(j mod S) / S``, ``S = min(K, SLOTS)``, :attr:`~lftrack.agents.runtime.loop.TickPlan.phase`):
+ticking all at the same instant on one loop, the last of them would start ``K`` ticks' work late; sharing a phase,
+the agents of a slot tick in one wake-up of the host's one timer (:class:`~lftrack.agents.runtime.loop.Ticker`), and
+the last of them starts at most a slot's share of the host's work late (``1 / S`` of a period at full load).
+An agent that ends (the run's end, divergence) undeclares its token and subscriptions as a process that exits would.
+Hosted neighbours talk through their one session: an estimate for a subscription of the same session is handed to
+it without a zenoh ``put``, and goes on the wire too while a subscriber in another session matches its key
+(``ZenohTransport.publish``; ``tests/transport/test_zenoh_link.py``).
 
 The launcher groups agents per process (:func:`host_groups`: neighbours together where it can, so that few messages
 cross between hosts) and connects the hosts' sessions along the graph (:func:`group_mesh`); ``lftrack compose
@@ -29,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from lftrack.agents.runtime.grouping import Traffic, grouped
+from lftrack.agents.runtime.loop import Ticker
 from lftrack.agents.runtime.process import (
     EXIT_STOPPED_EARLY,
     AgentOptions,
@@ -39,12 +43,13 @@ from lftrack.agents.runtime.process import (
 )
 from lftrack.scenarios import Scenario
 
-__all__ = ["ALONE_UP_TO", "group_mesh", "groups_of", "host_groups", "host_main", "link_group_logs", "per_agent",
-           "spread_ticks"]
+__all__ = ["ALONE_UP_TO", "SLOTS", "group_mesh", "groups_of", "host_groups", "host_main", "link_group_logs",
+           "per_agent", "spread_ticks"]
 
 _log = logging.getLogger("lftrack.host")
 
 ALONE_UP_TO = 16  # "auto": up to this many agents each keeps its own process (as before hosts; 21 held 100%)
+SLOTS = 16  # tick phases of a host: beyond this many agents, agents share them (a slot every 1.25 ms at 50 Hz)
 
 
 def groups_of(agent_ids: Sequence[str], per_process: int) -> list[list[str]]:
@@ -72,9 +77,13 @@ def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: 
     return grouped(agent_ids, [len(g) for g in groups], links)
 
 
-def spread_ticks(agents: Sequence[AgentOptions]) -> list[AgentOptions]:
-    """The hosted ``agents`` with their tick grids spread over a period: agent ``j`` of ``K`` at phase ``j / K``."""
-    return [replace(o, phase=j / len(agents)) for j, o in enumerate(agents)]
+def spread_ticks(agents: Sequence[AgentOptions], slots: int = SLOTS) -> list[AgentOptions]:
+    """The hosted ``agents`` with their tick grids spread over a period: agent ``j`` of ``K`` at phase ``(j mod S)
+    / S`` with ``S = min(K, slots)`` (``j / K`` up to ``slots`` agents)."""
+    if isinstance(slots, bool) or not isinstance(slots, int) or slots < 1:
+        raise ValueError(f"tick slots must be an integer >= 1, got {slots!r}")
+    s = min(len(agents), slots)
+    return [replace(o, phase=(j % s) / s) for j, o in enumerate(agents)]
 
 
 def per_agent(codes: Mapping[str, int | None], groups: Sequence[Sequence[str]]) -> dict[str, int | None]:
@@ -135,11 +144,12 @@ async def host_main(scenario: Scenario, agents: Sequence[AgentOptions], zenoh_op
         _log.error("hosted %s: the launcher is gone; not starting", [o.agent_id for o in agents])
         return EXIT_STOPPED_EARLY
     session = ZenohTransport.open(zenoh_options, loop)
+    ticker = Ticker()
     try:
         async def one(opts: AgentOptions, stop: asyncio.Event) -> int:
             transport = session.share()
             try:
-                return await serve_agent(scenario, opts, transport, stop, why=why)
+                return await serve_agent(scenario, opts, transport, stop, why=why, ticker=ticker)
             finally:
                 transport.close()
 

@@ -4,13 +4,21 @@ Simulated time is ``t = speed * (wall - t0) + offset``. Ticks are scheduled on a
 ``t0 + (k + phase) / (rate * speed)`` (plus seeded jitter), so they do not drift; a tick that wakes more than one
 period late skips the slots it missed and counts them. The core integrates over the time that really
 elapsed. The clock is injected, so tests can drive it.
+
+An agent alone sleeps until each of its slots. The agents of a host share one :class:`Ticker`: one timer for all of
+them, firing at the earliest slot due and ticking every agent whose slot has come, one after the other (agents
+sharing a phase tick in one wake-up of the loop instead of one each). Either way the slots, the late rule and the
+records are those of :class:`TickGrid`.
 """
 
 from __future__ import annotations
 
 import asyncio
+import heapq
+import itertools
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -20,13 +28,17 @@ from lftrack.agents.runtime.shell import AgentShell, ShellStatistics
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.transport.base import Transport
 
-__all__ = ["Clock", "SystemClock", "TickPlan", "run_agent"]
+__all__ = ["Clock", "SystemClock", "TickGrid", "TickPlan", "Ticker", "run_agent"]
 
 
 class Clock(Protocol):
     def wall(self) -> float: ...  # seconds, comparable between processes (the launcher hands out t0 on it)
 
     async def sleep_until(self, wall: float) -> None: ...
+
+    def call_at(self, wall: float, callback: Callable[[], None]) -> asyncio.Handle:
+        """Call ``callback`` on the running loop once ``wall`` has come (a :class:`Ticker`'s timer)."""
+        ...
 
 
 class SystemClock:
@@ -39,6 +51,9 @@ class SystemClock:
         delay = wall - time.time()
         if delay > 0:
             await asyncio.sleep(delay)
+
+    def call_at(self, wall: float, callback: Callable[[], None]) -> asyncio.Handle:
+        return asyncio.get_running_loop().call_later(max(0.0, wall - time.time()), callback)
 
 
 @dataclass(frozen=True)
@@ -66,38 +81,132 @@ class TickPlan:
         return self.speed * (wall - self.t0) + self.offset
 
 
+class TickGrid:
+    """One agent's slots on ``plan`` from wall time ``wall`` on (a restart joins at the current slot) and what a
+    wake-up at a slot does: :meth:`tick`."""
+
+    def __init__(self, plan: TickPlan, wall: float) -> None:
+        self.plan, self.period = plan, plan.period_wall
+        self._rng = np.random.default_rng(plan.seed)
+        self._k = max(0, math.ceil((wall - plan.t0) / self.period - plan.phase))
+        self.target = self._target()  # wall time of the next slot (jittered)
+
+    def _target(self) -> float:
+        plan = self.plan
+        target = plan.t0 + (self._k + plan.phase) * self.period
+        if plan.jitter:
+            target += self._rng.uniform(-0.5, 0.5) * plan.jitter * self.period
+        return target
+
+    def tick(self, shell: AgentShell, publish: Callable[[str, bytes], None], wall: float) -> bool:
+        """Woken at ``wall`` for the slot :attr:`target`: tick ``shell`` (or end), skip and count the slots a late
+        wake-up missed, move to the next slot. False once the agent is done (the run's end, divergence)."""
+        plan, period = self.plan, self.period
+        late = wall - self.target
+        t = plan.sim_time(wall)
+        if t > plan.duration + 0.5 / plan.rate_hz:
+            return False
+        if not shell.tick(t, publish, late=late):
+            return False  # diverged: the shell wrote the event
+        skipped = max(0, int(late // period)) if late > period else 0
+        shell.missed(skipped)
+        self._k += 1 + skipped
+        self.target = self._target()
+        return True
+
+
+class _Ticking:
+    """One agent on a :class:`Ticker`: its grid, what a tick does, its stop and its end."""
+
+    __slots__ = ("done", "grid", "step", "stop")
+
+    def __init__(self, grid: TickGrid, step: Callable[[float], bool], stop: asyncio.Event,
+                 done: asyncio.Future[None]) -> None:
+        self.grid, self.step, self.stop, self.done = grid, step, stop, done
+
+
+class Ticker:
+    """One timer for the agents of a loop (a host's): at the earliest slot due, tick every agent whose slot has
+    come, in slot order, each at its own wall time (so each one's ``late`` is its own)."""
+
+    def __init__(self, clock: Clock | None = None) -> None:
+        self.clock = clock or SystemClock()
+        self._due: list[tuple[float, int, _Ticking]] = []  # heap of (slot, order of arrival, agent)
+        self._order = itertools.count()
+        self._timer: asyncio.Handle | None = None
+        self._timer_at = math.inf
+
+    async def run(self, grid: TickGrid, step: Callable[[float], bool], stop: asyncio.Event) -> None:
+        """Tick ``step(wall)`` on ``grid``'s slots until it returns False or ``stop`` is set; an exception it raises
+        ends this agent (and is raised here), not the others."""
+        agent = _Ticking(grid, step, stop, asyncio.get_running_loop().create_future())
+        self._add(agent)
+        stopped = asyncio.ensure_future(stop.wait())
+        try:
+            await asyncio.wait({agent.done, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+            if not agent.done.done():
+                agent.done.cancel()  # stopped: the timer drops it when its slot comes
+        if not agent.done.cancelled():
+            agent.done.result()
+
+    def _add(self, agent: _Ticking) -> None:
+        heapq.heappush(self._due, (agent.grid.target, next(self._order), agent))
+        self._arm()
+
+    def _arm(self) -> None:
+        if self._due and self._due[0][0] < self._timer_at:
+            if self._timer is not None:
+                self._timer.cancel()
+            self._timer_at = self._due[0][0]
+            self._timer = self.clock.call_at(self._timer_at, self._fire)
+
+    def _fire(self) -> None:
+        self._timer, self._timer_at = None, math.inf
+        due, wall = self._due, self.clock.wall
+        while due and due[0][0] <= wall():
+            agent = heapq.heappop(due)[2]
+            if agent.done.done():
+                continue  # its run() saw the stop
+            if agent.stop.is_set():  # set since its last tick: no more ticks, as on its own timer
+                agent.done.set_result(None)
+                continue
+            try:
+                going = agent.step(wall())
+            except Exception as exc:  # this agent's error, raised by its run(); the others tick on
+                agent.done.set_exception(exc)
+                continue
+            if going:
+                heapq.heappush(due, (agent.grid.target, next(self._order), agent))
+            else:
+                agent.done.set_result(None)
+        self._arm()
+
+
 async def run_agent(shell: AgentShell, transport: Transport, plan: TickPlan, *, telemetry: TelemetryWriter,
-                    clock: Clock | None = None, stop: asyncio.Event | None = None) -> ShellStatistics:
-    """Tick ``shell`` on ``plan`` until ``plan.duration``, ``stop`` or divergence, publishing over ``transport``.
+                    clock: Clock | None = None, stop: asyncio.Event | None = None,
+                    ticker: Ticker | None = None) -> ShellStatistics:
+    """Tick ``shell`` on ``plan`` until ``plan.duration``, ``stop`` or divergence, publishing over ``transport``;
+    on its own timer, or on ``ticker``'s (shared with the other agents of a host; its clock is then the clock).
 
     ``shell`` writes its records to ``telemetry`` (``AgentShell(..., record=telemetry.write,
     reject_log=RejectLog(agent, time.monotonic))``); the final ``stats`` record goes there too.
     """
-    clock = clock or SystemClock()
+    clock = ticker.clock if ticker is not None else clock or SystemClock()
     stop = stop or asyncio.Event()
     transport.subscribe(shell.inbox_key, lambda key, payload: shell.on_data(key, payload,
                                                                             plan.sim_time(clock.wall())))
-    rng = np.random.default_rng(plan.seed)
-    period = plan.period_wall
-    k = max(0, math.ceil((clock.wall() - plan.t0) / period - plan.phase))  # a (re)start joins at the current slot
+    grid = TickGrid(plan, clock.wall())
+    publish = transport.publish
     try:
-        while not stop.is_set():
-            target = plan.t0 + (k + plan.phase) * period
-            if plan.jitter:
-                target += rng.uniform(-0.5, 0.5) * plan.jitter * period
-            await clock.sleep_until(target)
-            if stop.is_set():
-                break
-            wall = clock.wall()
-            late = wall - target
-            t = plan.sim_time(wall)
-            if t > plan.duration + 0.5 / plan.rate_hz:
-                break
-            if not shell.tick(t, transport.publish, late=late):
-                break  # diverged: the shell wrote the event
-            skipped = max(0, int(late // period)) if late > period else 0
-            shell.missed(skipped)
-            k += 1 + skipped
+        if ticker is not None:
+            await ticker.run(grid, lambda wall: grid.tick(shell, publish, wall), stop)
+        else:
+            while not stop.is_set():
+                await clock.sleep_until(grid.target)
+                if stop.is_set() or not grid.tick(shell, publish, clock.wall()):
+                    break
     finally:
         shell.ended = True  # messages still arriving (a lingering agent stays subscribed) are not this run's input
         telemetry.write(shell.stats_record())  # stamped with the last tick, as in virtual time

@@ -40,7 +40,7 @@ from typing import Any
 
 from lftrack.agents.runtime.agent import cores_for
 from lftrack.agents.runtime.guard import guard_for
-from lftrack.agents.runtime.loop import SystemClock, TickPlan, run_agent
+from lftrack.agents.runtime.loop import SystemClock, Ticker, TickPlan, run_agent
 from lftrack.agents.runtime.shell import AgentShell, RejectLog
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.agents.runtime.telemetry_stream import ChunkPublisher, file_server
@@ -259,10 +259,11 @@ async def agent_main(scenario: Scenario, opts: AgentOptions, zenoh_options: Any)
 
 
 async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, stop: asyncio.Event, *,
-                      why: list[str] | None = None) -> int:
+                      why: list[str] | None = None, ticker: Ticker | None = None) -> int:
     """One agent over an open ``transport`` (its own session, or its share of a host's): announce itself, wait
     for the start, run to the end, ``stop`` or divergence. Returns its exit code; the caller closes ``transport``.
-    ``why`` collects what stopped it early (shared with whoever sets ``stop``)."""
+    ``why`` collects what stopped it early (shared with whoever sets ``stop``); ``ticker``: the host's timer,
+    shared by its agents (:class:`~lftrack.agents.runtime.loop.Ticker`; else the agent sleeps until its slots)."""
     loop = asyncio.get_running_loop()
     why = [] if why is None else why
 
@@ -336,7 +337,8 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
                                reject_log=RejectLog(opts.agent_id, time.monotonic),
                                guard=guard_for(scenario, start["duration"]), record_inputs=True)
             try:
-                await run_agent(shell, link, plan, telemetry=telemetry, clock=SystemClock(), stop=stop)
+                await run_agent(shell, link, plan, telemetry=telemetry, clock=SystemClock(), stop=stop,
+                                ticker=ticker)
             finally:
                 if on_start.rejected:  # the control plane's refusals, next to the shell's stats
                     telemetry.write({"k": "event", "t": shell.last_t, "what": "control_rejected",
