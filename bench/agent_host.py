@@ -2,16 +2,18 @@
 
 A random connected graph of N followers (a seeded spanning tree plus N/2 chords) and the leader, every agent at
 50 Hz, speed 1. For each (N, K): the share of ticks on time (tick started within half a period of its slot, skipped
-slots count as late; metrics.json ``network.agents.*.on_time_fraction``, weighted by slots), the worst agent's, and
+slots count as late; metrics.json ``network.agents.*.on_time_fraction``, weighted by slots), the worst agent's, the
+age of the neighbours' values each tick used (``network.message_age_s``, simulated = wall s here), and
 the CPU the agent processes used while the run went on (user + system, sampled from /proc, start-up and shutdown
 left out) in cores, per agent per simulated second and per tick, and in all (start-up included). The
 process-per-agent baseline (K = 1) runs in the same command, so results compare as ratios.
 For each K the largest N tried with >= 98% of ticks on time is reported (every N given is run). The hosts'
 agents are grouped as the launcher groups them (neighbours together, ``grouping.py``); ``--grouping order`` takes
-them in scenario order instead, ``both`` runs each N both ways, one after the other.
+them in scenario order instead, ``both`` runs each N both ways, one after the other. ``--repeat R`` runs each N R
+times and judges the largest N by the median (whole runs on a shared machine swing by several percent).
 
     python bench/agent_host.py [--duration 10] [--baseline 26] [--hosts 2:50,100,150 --hosts 0:100,200]
-        [--grouping graph|order|both]
+        [--grouping graph|order|both] [--repeat R]
         --hosts K:N1,N2,...   K agents per process (0: "auto", one host per core), follower counts to try
 """
 
@@ -21,6 +23,7 @@ import argparse
 import json
 import os
 import resource
+import statistics
 import tempfile
 import threading
 import time
@@ -88,8 +91,8 @@ class _Sampler(threading.Thread):
         return (c2 - c1) / (t2 - t1)
 
 
-def one(tmp: Path, followers: int, per_process: int | str, duration: float, grouping: str = "graph") -> \
-        dict[str, Any]:
+def one(tmp: Path, followers: int, per_process: int | str, duration: float, grouping: str = "graph",
+        repeat: int = 0) -> dict[str, Any]:
     scenario = random_scenario(tmp, followers)
     links = traffic(scenario)
     groups = host_groups(scenario.agent_ids, per_process, links=links if grouping == "graph" else None)
@@ -97,7 +100,7 @@ def one(tmp: Path, followers: int, per_process: int | str, duration: float, grou
     cpu, wall = _children_cpu(), time.monotonic()
     sampler = _Sampler()
     sampler.start()
-    out = tmp / f"n{followers}-k{per_process}-{grouping}"
+    out = tmp / f"n{followers}-k{per_process}-{grouping}-{repeat}"
     try:
         row = measure(scenario, out, duration, groups=groups)
     finally:
@@ -113,10 +116,15 @@ def one(tmp: Path, followers: int, per_process: int | str, duration: float, grou
             "load_before": load, "load_after": os.getloadavg()[0]}
 
 
+def _ms(seconds: float | None) -> str:
+    return "-" if seconds is None else f"{1e3 * seconds:.1f}"
+
+
 def _print(row: dict[str, Any]) -> None:
     print(f"| {row['followers']} | {row['per_process']} | {row['processes']} | {row['grouping']} |"
           f" {100 * row['messages_between_hosts']:.0f}% | {100 * row['on_time_fraction']:.2f}% |"
-          f" {100 * row['worst_agent_on_time']:.2f}% | {row['achieved_ratio']:.3f} | {row['cpu_rate']:.2f} |"
+          f" {100 * row['worst_agent_on_time']:.2f}% | {row['achieved_ratio']:.3f} |"
+          f" {_ms(row['message_age_s']['p50'])} / {_ms(row['message_age_s']['p95'])} | {row['cpu_rate']:.2f} |"
           f" {1e3 * row['cpu_per_agent_per_sim_s']:.1f} | {row['cpu_us_per_tick']:.0f} | {row['cpu_s_total']:.1f} |"
           f" {row['load_before']:.1f} / {row['load_after']:.1f} |", flush=True)
 
@@ -129,28 +137,37 @@ def main() -> None:
     p.add_argument("--grouping", default="graph", choices=["graph", "order", "both"],
                    help="graph (the launcher's: neighbours together), order (the scenario's order), or both "
                         "(alternated per N)")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="runs of each N (and grouping), one after the other; the largest N is judged by their median")
     p.add_argument("--json")
     args = p.parse_args()
+    if args.repeat < 1:
+        p.error(f"--repeat must be >= 1, got {args.repeat}")
     groupings = ["graph", "order"] if args.grouping == "both" else [args.grouping]
     plans = [(1, args.baseline)] + [tuple(h.split(":", 1)) for h in args.hosts]
     results: dict[str, Any] = {"rows": [], "largest_n_98pct": {}}
     print("| followers N | agents / process K | processes | grouping | messages between hosts | on time | worst agent |"
           " achieved / nominal |"
-          " CPU cores used | CPU ms per agent per sim s | CPU µs per tick | CPU s in all | load 1 min before / after |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          " message age p50 / p95 ms | CPU cores used | CPU ms per agent per sim s | CPU µs per tick | CPU s in all |"
+          " load 1 min before / after |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp_name:
         for k_text, counts in plans:
             k: int | str = "auto" if str(k_text) == "0" else int(k_text)
             best = 0
             for n in (int(v) for v in counts.split(",") if v):
                 for grouping in groupings:
-                    row = one(Path(tmp_name), n, k, args.duration, grouping)
-                    results["rows"].append(row)
-                    _print(row)
-                    if row["on_time_fraction"] >= 0.98 and grouping == groupings[0]:
+                    shares = []
+                    for r in range(args.repeat):
+                        row = one(Path(tmp_name), n, k, args.duration, grouping, r)
+                        results["rows"].append(row)
+                        _print(row)
+                        shares.append(row["on_time_fraction"])
+                    if statistics.median(shares) >= 0.98 and grouping == groupings[0]:
                         best = max(best, n)
             results["largest_n_98pct"][str(k)] = best
-            print(f"K = {k}: largest N with >= 98% of ticks on time: {best} followers", flush=True)
+            print(f"K = {k}: largest N with >= 98% of ticks on time"
+                  f"{f' (median of {args.repeat} runs)' if args.repeat > 1 else ''}: {best} followers", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
 

@@ -54,7 +54,9 @@ def measure(scenario: scenarios.Scenario, out: Path, duration: float, **launch: 
     nominal = sum(a["rate_hz"] * duration for a in agents.values())
     return {"agents": len(agents), "rate_hz": scenario.runtime.rate_hz, "achieved_ratio": ticks / nominal,
             "missed_fraction": missed / max(ticks + missed, 1), "on_time_fraction": on_time / max(ticks + missed, 1),
-            "worst_agent_on_time": min(a["on_time_fraction"] for a in agents.values())}
+            "worst_agent_on_time": min(a["on_time_fraction"] for a in agents.values()),
+            "message_age_s": metrics["network"]["message_age_s"],  # at use, over every agent (p50, p95, max)
+            "overflowed": sum(int(a["overflowed"]) for a in agents.values())}
 
 
 def main() -> None:

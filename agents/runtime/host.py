@@ -7,8 +7,10 @@ telemetry file. Keys, payloads and timing are those of an agent process, so its 
 difference. The hosted agents' tick grids are spread over a period in up to :data:`SLOTS` phases (agent ``j`` of
 ``K`` at phase ``(j mod S) / S``, ``S = min(K, SLOTS)``, :attr:`~lftrack.agents.runtime.loop.TickPlan.phase`):
 ticking all at the same instant on one loop, the last of them would start ``K`` ticks' work late; sharing a phase,
-the agents of a slot tick in one wake-up of the host's one timer (:class:`~lftrack.agents.runtime.loop.Ticker`), and
-the last of them starts at most a slot's share of the host's work late (``1 / S`` of a period at full load).
+the agents of a slot tick one after the other in one wake-up of the host's one timer
+(:class:`~lftrack.agents.runtime.loop.Ticker`; without jitter, which gives each tick its own instant), so while the
+host keeps up the last of them starts about a slot's share of the host's work late (``1 / S`` of a period at full
+load).
 An agent that ends (the run's end, divergence) undeclares its token and subscriptions as a process that exits would.
 Hosted neighbours talk through their one session: an estimate for a subscription of the same session is handed to
 it without a zenoh ``put``, and goes on the wire too while a subscriber in another session matches its key

@@ -6,9 +6,11 @@ period late skips the slots it missed and counts them. The core integrates over 
 elapsed. The clock is injected, so tests can drive it.
 
 An agent alone sleeps until each of its slots. The agents of a host share one :class:`Ticker`: one timer for all of
-them, firing at the earliest slot due and ticking every agent whose slot has come, one after the other (agents
-sharing a phase tick in one wake-up of the loop instead of one each). Either way the slots, the late rule and the
-records are those of :class:`TickGrid`.
+them, firing at the earliest slot due and ticking every agent whose slot had come by then, one after the other
+(agents sharing a phase, without jitter, tick in one wake-up of the loop instead of one each); what falls due
+meanwhile waits one turn of the loop, so that receptions, signals and timers are served between two passes even when
+the host is behind. Either way the slots, the late rule and the records are those of :class:`TickGrid`. A stop
+ends an agent on its own timer at its next slot, on a ticker at once.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from lftrack.agents.runtime.shell import AgentShell, ShellStatistics
 from lftrack.agents.runtime.telemetry import TelemetryWriter
 from lftrack.transport.base import Transport
 
-__all__ = ["Clock", "SystemClock", "TickGrid", "TickPlan", "Ticker", "run_agent"]
+__all__ = ["Clock", "SystemClock", "TickGrid", "TickPlan", "Ticker", "TimerClock", "run_agent"]
 
 
 class Clock(Protocol):
@@ -36,8 +38,12 @@ class Clock(Protocol):
 
     async def sleep_until(self, wall: float) -> None: ...
 
+
+class TimerClock(Clock, Protocol):
+    """A :class:`Clock` with timers: what a :class:`Ticker` runs on."""
+
     def call_at(self, wall: float, callback: Callable[[], None]) -> asyncio.Handle:
-        """Call ``callback`` on the running loop once ``wall`` has come (a :class:`Ticker`'s timer)."""
+        """Call ``callback`` on the running loop once ``wall`` has come."""
         ...
 
 
@@ -126,10 +132,10 @@ class _Ticking:
 
 
 class Ticker:
-    """One timer for the agents of a loop (a host's): at the earliest slot due, tick every agent whose slot has
-    come, in slot order, each at its own wall time (so each one's ``late`` is its own)."""
+    """One timer for the agents of a loop (a host's): at the earliest slot due, tick every agent whose slot had come
+    by then, in slot order, each at its own wall time (so each one's ``late`` is its own)."""
 
-    def __init__(self, clock: Clock | None = None) -> None:
+    def __init__(self, clock: TimerClock | None = None) -> None:
         self.clock = clock or SystemClock()
         self._due: list[tuple[float, int, _Ticking]] = []  # heap of (slot, order of arrival, agent)
         self._order = itertools.count()
@@ -142,14 +148,17 @@ class Ticker:
         agent = _Ticking(grid, step, stop, asyncio.get_running_loop().create_future())
         self._add(agent)
         stopped = asyncio.ensure_future(stop.wait())
+        error: BaseException | None = None
         try:
             await asyncio.wait({agent.done, stopped}, return_when=asyncio.FIRST_COMPLETED)
         finally:
             stopped.cancel()
             if not agent.done.done():
                 agent.done.cancel()  # stopped: the timer drops it when its slot comes
-        if not agent.done.cancelled():
-            agent.done.result()
+            elif not agent.done.cancelled():
+                error = agent.done.exception()  # retrieved even if this run() is being cancelled
+        if error is not None:
+            raise error
 
     def _add(self, agent: _Ticking) -> None:
         heapq.heappush(self._due, (agent.grid.target, next(self._order), agent))
@@ -159,40 +168,52 @@ class Ticker:
         if self._due and self._due[0][0] < self._timer_at:
             if self._timer is not None:
                 self._timer.cancel()
-            self._timer_at = self._due[0][0]
-            self._timer = self.clock.call_at(self._timer_at, self._fire)
+            at = self._due[0][0]
+            self._timer = self.clock.call_at(at, self._fire)
+            self._timer_at = at
 
     def _fire(self) -> None:
         self._timer, self._timer_at = None, math.inf
         due, wall = self._due, self.clock.wall
-        while due and due[0][0] <= wall():
-            agent = heapq.heappop(due)[2]
-            if agent.done.done():
-                continue  # its run() saw the stop
-            if agent.stop.is_set():  # set since its last tick: no more ticks, as on its own timer
-                agent.done.set_result(None)
-                continue
-            try:
-                going = agent.step(wall())
-            except Exception as exc:  # this agent's error, raised by its run(); the others tick on
-                agent.done.set_exception(exc)
-                continue
-            if going:
-                heapq.heappush(due, (agent.grid.target, next(self._order), agent))
-            else:
-                agent.done.set_result(None)
-        self._arm()
+        now = wall()  # the slots due now; what falls due during this pass waits one turn of the loop
+        try:
+            while due and due[0][0] <= now:
+                agent = heapq.heappop(due)[2]
+                if agent.done.done():
+                    continue  # its run() saw the stop
+                if agent.stop.is_set():  # set since its last tick: no more ticks, as on its own timer
+                    agent.done.set_result(None)
+                    continue
+                try:
+                    going = agent.step(wall())
+                except (KeyboardInterrupt, SystemExit):
+                    raise
+                except asyncio.CancelledError:
+                    agent.done.cancel()
+                    continue
+                except BaseException as exc:  # this agent's error, raised by its run(); the others tick on
+                    agent.done.set_exception(exc)
+                    continue
+                if going:
+                    heapq.heappush(due, (agent.grid.target, next(self._order), agent))
+                else:
+                    agent.done.set_result(None)
+        finally:
+            self._arm()
 
 
 async def run_agent(shell: AgentShell, transport: Transport, plan: TickPlan, *, telemetry: TelemetryWriter,
                     clock: Clock | None = None, stop: asyncio.Event | None = None,
                     ticker: Ticker | None = None) -> ShellStatistics:
     """Tick ``shell`` on ``plan`` until ``plan.duration``, ``stop`` or divergence, publishing over ``transport``;
-    on its own timer, or on ``ticker``'s (shared with the other agents of a host; its clock is then the clock).
+    on its own timer, or on ``ticker``'s (shared with the other agents of a host; its clock is then the clock: a
+    different ``clock`` is refused).
 
     ``shell`` writes its records to ``telemetry`` (``AgentShell(..., record=telemetry.write,
     reject_log=RejectLog(agent, time.monotonic))``); the final ``stats`` record goes there too.
     """
+    if ticker is not None and clock is not None and clock is not ticker.clock:
+        raise ValueError("run_agent: an agent on a ticker runs on the ticker's clock; pass no other clock")
     clock = ticker.clock if ticker is not None else clock or SystemClock()
     stop = stop or asyncio.Event()
     transport.subscribe(shell.inbox_key, lambda key, payload: shell.on_data(key, payload,

@@ -337,8 +337,8 @@ async def serve_agent(scenario: Scenario, opts: AgentOptions, transport: Any, st
                                reject_log=RejectLog(opts.agent_id, time.monotonic),
                                guard=guard_for(scenario, start["duration"]), record_inputs=True)
             try:
-                await run_agent(shell, link, plan, telemetry=telemetry, clock=SystemClock(), stop=stop,
-                                ticker=ticker)
+                await run_agent(shell, link, plan, telemetry=telemetry, clock=None if ticker else SystemClock(),
+                                stop=stop, ticker=ticker)
             finally:
                 if on_start.rejected:  # the control plane's refusals, next to the shell's stats
                     telemetry.write({"k": "event", "t": shell.last_t, "what": "control_rejected",
