@@ -373,6 +373,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "tokens, faults, telemetry files), on one event loop and one Zenoh session.")
     p.add_argument("--scenario", required=True, help="a scenario file, or the name of a shipped one")
     p.add_argument("--agents", required=True, help="comma list of agent ids, e.g. leader,f1,f2")
+    p.add_argument("--cpu", type=int, metavar="N",
+                   help="run on CPU N only (`lftrack run` gives each host a CPU of its own when it can)")
     add_agent_flags(p)
     p.set_defaults(handler=cmd_host)
 

@@ -71,7 +71,7 @@ def cmd_host(args: argparse.Namespace) -> int:
             raise ValueError("--secure runs one agent per process (each holds only its own key): use lftrack agent")
         run = run_id_of(args, "host")
         return asyncio.run(host_main(scenario, [agent_options(args, a, run) for a in ids],
-                                     zenoh_options(args, None, run)))
+                                     zenoh_options(args, None, run), cpu=args.cpu))
     except (ValueError, RuntimeError) as exc:
         print(f"lftrack host: {exc}", file=sys.stderr)
         return 2

@@ -18,7 +18,9 @@ it without a zenoh ``put``, and goes on the wire too while a subscriber in anoth
 
 The launcher groups agents per process (:func:`host_groups`: neighbours together where it can, so that few messages
 cross between hosts) and connects the hosts' sessions along the graph (:func:`group_mesh`); ``lftrack compose
---agents-per-container`` groups them per container the same way.
+--agents-per-container`` groups them per container the same way. When every process is a host and there are no more
+of them than CPUs, each host runs on a CPU of its own (:func:`host_cpus`, ``lftrack host --cpu``): its loop and its
+zenoh threads stay on one core's caches instead of following the kernel's moves between cores.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import logging
 import math
 import os
 import signal
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -45,8 +47,8 @@ from lftrack.agents.runtime.process import (
 )
 from lftrack.scenarios import Scenario
 
-__all__ = ["ALONE_UP_TO", "SLOTS", "group_mesh", "groups_of", "host_groups", "host_main", "link_group_logs",
-           "per_agent", "spread_ticks"]
+__all__ = ["ALONE_UP_TO", "SLOTS", "group_mesh", "groups_of", "host_cpus", "host_groups", "host_main",
+           "link_group_logs", "per_agent", "pin_to_cpu", "spread_ticks"]
 
 _log = logging.getLogger("lftrack.host")
 
@@ -77,6 +79,32 @@ def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: 
     if links is None or len(groups) == 1 or per_process == 1:
         return groups
     return grouped(agent_ids, [len(g) for g in groups], links)
+
+
+def host_cpus(groups: Sequence[Sequence[str]], allowed: Collection[int] | None = None) -> dict[str, int]:
+    """The CPU each process of ``groups`` (named by its first agent) runs on: one of ``allowed`` (default the CPUs
+    this process may use) each, in order, when every process hosts several agents and there are no more processes
+    than CPUs; otherwise none (``{}``: the kernel places them)."""
+    if allowed is None:
+        if not hasattr(os, "sched_getaffinity"):
+            return {}
+        allowed = os.sched_getaffinity(0)
+    cpus = sorted(allowed)
+    if len(groups) < 2 or len(groups) > len(cpus) or any(len(g) < 2 for g in groups):
+        return {}
+    return {g[0]: cpu for g, cpu in zip(groups, cpus, strict=False)}
+
+
+def pin_to_cpu(cpu: int) -> None:
+    """Run this process, and every thread it starts from now on, on ``cpu`` only (``ValueError`` if it may not)."""
+    if isinstance(cpu, bool) or not isinstance(cpu, int) or cpu < 0:
+        raise ValueError(f"--cpu must be an integer >= 0, got {cpu!r}")
+    if not hasattr(os, "sched_setaffinity"):
+        raise ValueError("--cpu needs Linux (os.sched_setaffinity)")
+    allowed = sorted(os.sched_getaffinity(0))
+    if cpu not in allowed:
+        raise ValueError(f"--cpu {cpu}: this process may run on CPUs {allowed} only")
+    os.sched_setaffinity(0, {cpu})
 
 
 def spread_ticks(agents: Sequence[AgentOptions], slots: int = SLOTS) -> list[AgentOptions]:
@@ -121,15 +149,20 @@ def group_mesh(scenario: Scenario, groups: Sequence[Sequence[str]],
     return {names[i]: [endpoints[names[j]] for j in sorted(js)] for i, js in linked.items()}
 
 
-async def host_main(scenario: Scenario, agents: Sequence[AgentOptions], zenoh_options: Any) -> int:
+async def host_main(scenario: Scenario, agents: Sequence[AgentOptions], zenoh_options: Any, *,
+                    cpu: int | None = None) -> int:
     """Run ``agents`` (one :class:`AgentOptions` each) on one session until every one ended; returns the
     process exit code: 0 if all ended well, else the largest of their codes. An agent that raised (no start
-    message, say) is logged; the first such error is raised once every agent has ended."""
+    message, say) is logged; the first such error is raised once every agent has ended. ``cpu``: run on that CPU
+    only (:func:`pin_to_cpu`, before zenoh starts its threads)."""
     from lftrack.transport.zenoh_link import ZenohTransport
 
     check_agent_ids(scenario, [o.agent_id for o in agents])
     if len({o.agent_id for o in agents}) != len(agents):
         raise ValueError(f"an agent is hosted twice: {[o.agent_id for o in agents]}")
+    if cpu is not None:
+        pin_to_cpu(cpu)
+        _log.info("hosted %d agents on CPU %d", len(agents), cpu)
     agents = spread_ticks(agents)
     loop = asyncio.get_running_loop()
     stops = [asyncio.Event() for _ in agents]

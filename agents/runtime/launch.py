@@ -33,7 +33,7 @@ from lftrack.agents.runtime.command import agent_command, agent_scenario_file, h
 from lftrack.agents.runtime.coordinator import Coordinator, PresenceTimeout
 from lftrack.agents.runtime.deaths import mark_deaths, summary
 from lftrack.agents.runtime.grouping import cut, traffic
-from lftrack.agents.runtime.host import group_mesh, host_groups, link_group_logs, per_agent
+from lftrack.agents.runtime.host import group_mesh, host_cpus, host_groups, link_group_logs, per_agent
 from lftrack.agents.runtime.process import LAUNCHER_PID_ENV, START_TOKEN_ENV
 from lftrack.agents.runtime.results import write_distributed_run
 from lftrack.agents.runtime.summary import LiveSummary
@@ -61,15 +61,17 @@ def mesh(scenario: Scenario, endpoints: dict[str, str]) -> dict[str, list[str]]:
 async def _spawn(source: Path, agent: str | list[str], *, run: str, listen: str, connect: list[str], out: Path,
                  speed: float, duration: float, seed: int = 0, start_token: bytes | None = None,
                  config: str | None = None, cfg: Sequence[str] = (),
-                 secure: Path | None = None) -> asyncio.subprocess.Process:
-    """One process: ``lftrack agent`` for an agent, ``lftrack host`` for a list of several (logs/<first>.log)."""
+                 secure: Path | None = None, cpu: int | None = None) -> asyncio.subprocess.Process:
+    """One process: ``lftrack agent`` for an agent, ``lftrack host`` for a list of several (logs/<first>.log);
+    ``cpu``: the host's CPU (``--cpu``)."""
     if isinstance(agent, list) and len(agent) == 1:
         agent = agent[0]
     log = open(out / "logs" / f"{agent if isinstance(agent, str) else agent[0]}.log", "wb")  # noqa: SIM115
     command: Any = agent_command if isinstance(agent, str) else host_command
     args = python_command(command(str(source), agent, run=run, out=out / "agents", listen=[listen],
                                   connect=connect, speed=speed, duration=duration, config=config, cfg=cfg,
-                                  secure=secure, extra=["--seed", str(seed)] if seed else ()))
+                                  secure=secure, extra=[*(["--seed", str(seed)] if seed else ()),
+                                                        *(["--cpu", str(cpu)] if cpu is not None else ())]))
     env = {k: v for k, v in os.environ.items() if k != START_TOKEN_ENV}
     env[LAUNCHER_PID_ENV] = str(os.getpid())  # the agent stops when this process dies (exit_with_launcher)
     if start_token is not None:
@@ -138,13 +140,15 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
         endpoints = {a: tls_endpoint(e) for a, e in endpoints.items()}
         launcher_cfg += secure_cfg(certs, COORDINATOR, run=run)
     dials = group_mesh(scenario, groups, endpoints)
+    cpus = host_cpus(groups)
     token = new_start_token()
     procs: dict[str, asyncio.subprocess.Process] = {}
     try:
         for group in groups:
             procs[group[0]] = await _spawn(source, group, run=run, listen=endpoints[group[0]],
                                            connect=dials[group[0]], out=out, speed=speed, duration=duration,
-                                           seed=seed, start_token=token, config=config, cfg=cfg, secure=certs)
+                                           seed=seed, start_token=token, config=config, cfg=cfg, secure=certs,
+                                           cpu=cpus.get(group[0]))
             link_group_logs(out / "logs", group)
         loop = asyncio.get_running_loop()
         options = ZenohOptions(connect=list(endpoints.values()), config_file=config, cfg=launcher_cfg)
@@ -166,7 +170,7 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
             transport.close()
         return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
                 "stopped_after_end": sorted(hung), "data_run": keys.data_run_id(run, coordinator.t0), "signed": True,
-                "secure": secure}
+                "secure": secure, "cpus": cpus}
     except BaseException:
         await _stop_all(procs, grace=0.0)
         raise
