@@ -31,7 +31,7 @@ def layout_line(launcher: dict[str, Any]) -> str | None:
     groups = launcher.get("groups") or []
     if len(groups) == sum(map(len, groups)):
         return None
-    cpus = launcher.get("cpus") or {}
+    cpus = launcher.get("cpus") or []  # per process, in the order of the groups
     return (f"layout: {sum(map(len, groups))} agents in {len(groups)} processes (up to {max(map(len, groups))} "
             f"each); {100 * launcher.get('between_processes', 0.0):.0f}% of the messages go between processes"
-            + (f"; each on a CPU of its own ({', '.join(map(str, cpus.values()))})" if cpus else ""))
+            + (f"; each on a CPU of its own ({', '.join(map(str, cpus))})" if cpus else ""))

@@ -18,9 +18,9 @@ it without a zenoh ``put``, and goes on the wire too while a subscriber in anoth
 
 The launcher groups agents per process (:func:`host_groups`: neighbours together where it can, so that few messages
 cross between hosts) and connects the hosts' sessions along the graph (:func:`group_mesh`); ``lftrack compose
---agents-per-container`` groups them per container the same way. When every process is a host and there are no more
-of them than CPUs, each host runs on a CPU of its own (:func:`host_cpus`, ``lftrack host --cpu``): its loop and its
-zenoh threads stay on one core's caches instead of following the kernel's moves between cores.
+--agents-per-container`` groups them per container the same way. When the run is one host per usable CPU (``auto``
+beyond :data:`ALONE_UP_TO` agents), each host runs on a CPU of its own (:func:`host_cpus`, ``lftrack host --cpu``):
+its loop and its zenoh threads stay on one core's caches instead of following the kernel's moves between cores.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import math
 import os
 import signal
 from collections.abc import Collection, Mapping, Sequence
+from contextlib import suppress
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -48,7 +49,7 @@ from lftrack.agents.runtime.process import (
 from lftrack.scenarios import Scenario
 
 __all__ = ["ALONE_UP_TO", "SLOTS", "group_mesh", "groups_of", "host_cpus", "host_groups", "host_main",
-           "link_group_logs", "per_agent", "pin_to_cpu", "spread_ticks"]
+           "link_group_logs", "per_agent", "pin_to_cpu", "spread_ticks", "usable_cpus"]
 
 _log = logging.getLogger("lftrack.host")
 
@@ -68,10 +69,10 @@ def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: 
                 links: Traffic | None = None) -> list[list[str]]:
     """The processes of a run: groups of ``per_process`` agents (:func:`groups_of`'s sizes); ``"auto"``: one
     process per agent up to :data:`ALONE_UP_TO` agents, else one process per core (``cores``, default
-    ``os.cpu_count()``). With ``links`` (:func:`~lftrack.agents.runtime.grouping.traffic`), the agents of a group
+    :func:`usable_cpus`). With ``links`` (:func:`~lftrack.agents.runtime.grouping.traffic`), the agents of a group
     are chosen along the graph (:func:`~lftrack.agents.runtime.grouping.grouped`), else in scenario order."""
     if per_process == "auto":
-        n, cores = len(agent_ids), cores or os.cpu_count() or 1
+        n, cores = len(agent_ids), cores or len(usable_cpus()) or 1
         per_process = 1 if n <= ALONE_UP_TO else math.ceil(n / cores)
     if isinstance(per_process, str):
         raise ValueError(f"agents per process must be an integer >= 1 or 'auto', got {per_process!r}")
@@ -81,30 +82,53 @@ def host_groups(agent_ids: Sequence[str], per_process: int | str = 1, *, cores: 
     return grouped(agent_ids, [len(g) for g in groups], links)
 
 
-def host_cpus(groups: Sequence[Sequence[str]], allowed: Collection[int] | None = None) -> dict[str, int]:
-    """The CPU each process of ``groups`` (named by its first agent) runs on: one of ``allowed`` (default the CPUs
-    this process may use) each, in order, when every process hosts several agents and there are no more processes
-    than CPUs; otherwise none (``{}``: the kernel places them)."""
-    if allowed is None:
-        if not hasattr(os, "sched_getaffinity"):
-            return {}
-        allowed = os.sched_getaffinity(0)
-    cpus = sorted(allowed)
-    if len(groups) < 2 or len(groups) > len(cpus) or any(len(g) < 2 for g in groups):
-        return {}
-    return {g[0]: cpu for g, cpu in zip(groups, cpus, strict=False)}
+def usable_cpus() -> list[int]:
+    """The CPUs this process may run on (its affinity: a container's or ``taskset``'s set), in order."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
 
 
-def pin_to_cpu(cpu: int) -> None:
-    """Run this process, and every thread it starts from now on, on ``cpu`` only (``ValueError`` if it may not)."""
+def host_cpus(groups: Sequence[Sequence[str]], allowed: Collection[int] | None = None) -> list[int]:
+    """The CPU of each process of ``groups``, in order: one of ``allowed`` (default :func:`usable_cpus`) each when
+    the run is one host of several agents per CPU, at least two of them; otherwise none (``[]``: the kernel places
+    them, as it may spread a host's threads over idle cores)."""
+    cpus = sorted(allowed) if allowed is not None else usable_cpus()
+    if len(groups) < 2 or len(groups) != len(cpus) or any(len(g) < 2 for g in groups):
+        return []
+    return cpus
+
+
+def pin_to_cpu(cpu: int) -> bool:
+    """Run this process (every thread it has, and those it starts from now on) on ``cpu`` only. ``ValueError`` for a
+    CPU it may not use; False (logged) if the kernel refuses all the same (a container forbidding it, a CPU just
+    gone offline): the host then runs where the kernel puts it."""
     if isinstance(cpu, bool) or not isinstance(cpu, int) or cpu < 0:
         raise ValueError(f"--cpu must be an integer >= 0, got {cpu!r}")
     if not hasattr(os, "sched_setaffinity"):
         raise ValueError("--cpu needs Linux (os.sched_setaffinity)")
-    allowed = sorted(os.sched_getaffinity(0))
+    allowed = usable_cpus()
     if cpu not in allowed:
-        raise ValueError(f"--cpu {cpu}: this process may run on CPUs {allowed} only")
-    os.sched_setaffinity(0, {cpu})
+        raise ValueError(f"--cpu {cpu}: this process may run on CPUs {_ranges(allowed)} only")
+    try:
+        for tid in sorted(int(t) for t in os.listdir("/proc/self/task")):  # numpy's BLAS threads are up already
+            with suppress(ProcessLookupError):  # a thread that ended meanwhile
+                os.sched_setaffinity(tid, {cpu})
+    except OSError as exc:
+        _log.warning("cannot keep this host on CPU %d (%s); the kernel places it", cpu, exc.strerror or exc)
+        return False
+    return True
+
+
+def _ranges(cpus: Sequence[int]) -> str:
+    """``0-3,8,10-11``."""
+    runs: list[list[int]] = []
+    for c in cpus:
+        if runs and c == runs[-1][1] + 1:
+            runs[-1][1] = c
+        else:
+            runs.append([c, c])
+    return ",".join(f"{a}-{b}" if b > a else str(a) for a, b in runs)
 
 
 def spread_ticks(agents: Sequence[AgentOptions], slots: int = SLOTS) -> list[AgentOptions]:
@@ -160,8 +184,7 @@ async def host_main(scenario: Scenario, agents: Sequence[AgentOptions], zenoh_op
     check_agent_ids(scenario, [o.agent_id for o in agents])
     if len({o.agent_id for o in agents}) != len(agents):
         raise ValueError(f"an agent is hosted twice: {[o.agent_id for o in agents]}")
-    if cpu is not None:
-        pin_to_cpu(cpu)
+    if cpu is not None and pin_to_cpu(cpu):
         _log.info("hosted %d agents on CPU %d", len(agents), cpu)
     agents = spread_ticks(agents)
     loop = asyncio.get_running_loop()

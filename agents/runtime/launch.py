@@ -140,7 +140,7 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
         endpoints = {a: tls_endpoint(e) for a, e in endpoints.items()}
         launcher_cfg += secure_cfg(certs, COORDINATOR, run=run)
     dials = group_mesh(scenario, groups, endpoints)
-    cpus = host_cpus(groups)
+    cpus = dict(zip((g[0] for g in groups), host_cpus(groups), strict=False))  # {} unless one host per CPU
     token = new_start_token()
     procs: dict[str, asyncio.subprocess.Process] = {}
     try:
@@ -170,7 +170,7 @@ async def launch(scenario: Scenario, out: Path, *, run: str, speed: float, durat
             transport.close()
         return {"exit_codes": codes, "presence_s": presence_s, "events": coordinator.events, "t0": coordinator.t0,
                 "stopped_after_end": sorted(hung), "data_run": keys.data_run_id(run, coordinator.t0), "signed": True,
-                "secure": secure, "cpus": cpus}
+                "secure": secure, "cpus": [cpus[g[0]] for g in groups] if cpus else []}
     except BaseException:
         await _stop_all(procs, grace=0.0)
         raise

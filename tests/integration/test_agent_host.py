@@ -14,7 +14,7 @@ import pytest
 from lftrack import scenarios
 from lftrack.agents.cli_output import layout_line
 from lftrack.agents.runtime.grouping import cut, traffic
-from lftrack.agents.runtime.host import host_cpus
+from lftrack.agents.runtime.host import host_cpus, usable_cpus
 from lftrack.agents.runtime.launch import run_to_dir
 from lftrack.agents.runtime.telemetry import read_records
 from lftrack.agents.testing.soundness import assert_sound
@@ -73,15 +73,16 @@ def test_a_mixed_run_of_hosts_and_processes_is_sound(tmp_path: Path) -> None:
     assert (tmp_path / "run" / "logs" / "f2.log").resolve() == (tmp_path / "run" / "logs" / "leader.log").resolve()
 
 
-def test_two_hosts_run_each_on_a_cpu_of_its_own_when_there_are_two(tmp_path: Path) -> None:
-    """Every process a host and no more of them than CPUs: each host pins itself to one (``lftrack host --cpu``)."""
+def test_one_host_per_cpu_runs_each_on_a_cpu_of_its_own(tmp_path: Path) -> None:
+    """One host per CPU this process may use: each host pins itself to one (``lftrack host --cpu``)."""
     scenario = _scenario(tmp_path)
-    groups = [["leader", "f1", "f2"], ["f3", "f4", "f5"]]
+    n = len(usable_cpus())
+    groups = [["leader", "f1", "f2"], ["f3", "f4", "f5"]] if n == 2 else [list(scenario.agent_ids)]
     metrics = run_to_dir(scenario, tmp_path / "run", speed=1.0, duration=5.0, groups=groups)
-    cpus = metrics["launcher"]["cpus"]
-    assert cpus == host_cpus(groups)  # {} on a machine where this process may use one CPU only
-    for host, cpu in cpus.items():
-        assert f"hosted 3 agents on CPU {cpu}" in (tmp_path / "run" / "logs" / f"{host}.log").read_text()
+    cpus = json.loads((tmp_path / "run" / "metrics.json").read_text())["launcher"]["cpus"]
+    assert cpus == metrics["launcher"]["cpus"] == host_cpus(groups)  # [] unless this machine has 2 usable CPUs
+    for group, cpu in zip(groups, cpus, strict=False):
+        assert f"hosted 3 agents on CPU {cpu}" in (tmp_path / "run" / "logs" / f"{group[0]}.log").read_text()
     if cpus:
-        assert layout_line(metrics["launcher"]).endswith(f"each on a CPU of its own ({cpus['leader']}, {cpus['f3']})")
+        assert layout_line(metrics["launcher"]).endswith(f"each on a CPU of its own ({cpus[0]}, {cpus[1]})")
     assert_sound(tmp_path / "run", min_delivery=0.9)

@@ -164,7 +164,8 @@ def test_host_command_parses_as_the_host_subcommand() -> None:
     one = build_parser().parse_args(agent_command("paper-first-order", "f1", run="r", out="/t", listen=ns.listen,
                                                   connect=ns.connect, speed=2.0, duration=5.0, extra=["--seed", "3"]))
     flags = set(vars(one)) - {"id", "handler", "command"}
-    assert flags == set(vars(ns)) - {"agents", "handler", "command"}  # the same flags as `agent`
+    assert flags == set(vars(ns)) - {"agents", "cpu", "handler", "command"}  # the same flags as `agent`, and --cpu
+    assert ns.cpu is None and build_parser().parse_args([*args, "--cpu", "1"]).cpu == 1
     assert {k: getattr(one, k) for k in flags} == {k: getattr(ns, k) for k in flags}
     with pytest.raises(ValueError, match="agent_ids"):
         host_command("paper-first-order", "f1", run="r", out="/t")
