@@ -18,8 +18,8 @@ it without a zenoh ``put``, and goes on the wire too while a subscriber in anoth
 
 The launcher groups agents per process (:func:`host_groups`: neighbours together where it can, so that few messages
 cross between hosts) and connects the hosts' sessions along the graph (:func:`group_mesh`); ``lftrack compose
---agents-per-container`` groups them per container the same way. When the run is one host per usable CPU (``auto``
-beyond :data:`ALONE_UP_TO` agents), each host runs on a CPU of its own (:func:`host_cpus`, ``lftrack host --cpu``):
+--agents-per-container`` groups them per container the same way. When the run is one host per usable CPU (what
+``auto`` makes of enough agents), each host runs on a CPU of its own (:func:`host_cpus`, ``lftrack host --cpu``):
 its loop and its zenoh threads stay on one core's caches instead of following the kernel's moves between cores.
 """
 
