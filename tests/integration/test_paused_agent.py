@@ -21,11 +21,14 @@ from lftrack.agents.testing.processes import agent_processes
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 
-def _pid_of(agent: str, telemetry: Path) -> int:
-    """The agent process whose command line has ``--id agent`` and ``--out telemetry``."""
-    found = [pid for pid, args in agent_processes(str(telemetry), agent).items() if str(telemetry) in args]
-    assert found, f"no process of {agent} with --out {telemetry}"
-    return found[0]
+def _pid_of(agent: str, telemetry: Path, run: subprocess.Popen[bytes], deadline: float) -> int:
+    """The agent process whose command line has ``--id agent`` and ``--out telemetry``, once it is up."""
+    while True:
+        found = [pid for pid, args in agent_processes(str(telemetry), agent).items() if str(telemetry) in args]
+        if found:
+            return found[0]
+        assert run.poll() is None and time.monotonic() < deadline, f"no process of {agent} with --out {telemetry}"
+        time.sleep(0.1)
 
 
 def _ticks(path: Path) -> list[dict]:
@@ -40,17 +43,23 @@ def test_a_paused_follower_resumes_without_a_jump(tmp_path: Path) -> None:
     try:
         telemetry = out / "agents"
         deadline = time.monotonic() + 120
+        pid = _pid_of("f3", telemetry, run, deadline)  # found while it runs, before its records are read
         while not any(r["t"] > 5.0 for r in _ticks(telemetry / "f3.telemetry")):  # flushed every 0.5 s
             assert run.poll() is None and time.monotonic() < deadline, "the run never got to t = 5 s"
             time.sleep(0.2)
-        pid = _pid_of("f3", telemetry)
-        os.kill(pid, signal.SIGSTOP)
+        try:
+            os.kill(pid, signal.SIGSTOP)
+        except ProcessLookupError:
+            last = max((r["t"] for r in _ticks(telemetry / "f3.telemetry")), default=None)
+            pytest.fail(f"f3 (pid {pid}) ended before it could be paused: its last tick t = {last}, the run "
+                        f"{'ended' if run.poll() is not None else 'goes on'} (this test was starved of CPU)")
         time.sleep(5.0)
         os.kill(pid, signal.SIGCONT)
         output, _ = run.communicate(timeout=180)
     finally:
         if run.poll() is None:
             run.kill()
+            run.communicate()  # reaped and its pipe closed: no ResourceWarning for the next test to trip over
     assert run.returncode == 0, output.decode(errors="replace")[-3000:]
     f3 = _ticks(telemetry / "f3.telemetry")
     t = np.array([r["t"] for r in f3])
