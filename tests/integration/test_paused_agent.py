@@ -44,9 +44,14 @@ def test_a_paused_follower_resumes_without_a_jump(tmp_path: Path) -> None:
         telemetry = out / "agents"
         deadline = time.monotonic() + 120
         pid = _pid_of("f3", telemetry, run, deadline)  # found while it runs, before its records are read
-        while not any(r["t"] > 5.0 for r in _ticks(telemetry / "f3.telemetry")):  # flushed every 0.5 s
-            assert run.poll() is None and time.monotonic() < deadline, "the run never got to t = 5 s"
-            time.sleep(0.2)
+        t0 = None  # the run's start (wall), from f3's first record: the pause comes at t = 5 s by the clock, not
+        while t0 is None:  # by re-reading a growing file (a loaded machine made that 15 s late)
+            starts = [r for r in read_records(telemetry / "f3.telemetry") if r.get("what") == "start"] \
+                if (telemetry / "f3.telemetry").exists() else []
+            t0 = starts[0]["t0"] if starts else None
+            assert run.poll() is None and time.monotonic() < deadline, "f3 never started"
+            time.sleep(0.1)
+        time.sleep(max(0.0, t0 + 5.0 - time.time()))
         try:
             os.kill(pid, signal.SIGSTOP)
         except ProcessLookupError:
